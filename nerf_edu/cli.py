@@ -132,7 +132,8 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from nerf_edu.train import TrainConfig, train
+    from nerf_edu.train import TrainConfig, TrainError, train
+    from nerf_edu.train.runs import read_run_config
 
     _one_line_warnings()
     if _wants_avatar(args):
@@ -162,7 +163,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         base = {}
         if args.resume and (out / "config.json").is_file():
-            base = TrainConfig.from_json(out / "config.json").to_dict()
+            base = read_run_config(TrainConfig, out, TrainError).to_dict()
         config = TrainConfig.from_dict({**base, **given})
     except ValueError as err:  # an option with an unusable value: name it as on the command line
         name, _, rest = str(err).partition(":")
@@ -357,7 +358,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"nerf-edu: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("nerf-edu: interrupted", file=sys.stderr)
+        resume = " (the last checkpoint is kept: continue with --resume)" \
+            if args.command == "train" else ""
+        print(f"nerf-edu: interrupted{resume}", file=sys.stderr)
         return 130
 
 

@@ -98,7 +98,7 @@ def test_resume_is_bit_identical_with_the_occupancy_grid(scene, tmp_path):
         assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a), name
     assert int(resumed.fields["grid"].n_updates) == 2  # steps 1 and 9
     sa = load_checkpoint(latest_checkpoint(tmp_path / "a" / "checkpoints"))
-    assert {"values", "occupied", "n_updates"} <= set(sa["fields"]["grid"])
+    assert {"values", "occupied", "n_updates"} <= set(sa["modules"]["grid"])
     assert [r["psnr"] for r in straight.history] == [r["psnr"] for r in resumed.history]
     assert [r["skipped_fraction"] for r in straight.history] == [
         r["skipped_fraction"] for r in resumed.history]

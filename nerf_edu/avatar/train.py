@@ -58,9 +58,21 @@ from nerf_edu.avatar.groundtruth import camera_rays
 from nerf_edu.avatar.insta import InstaSplit, load_insta
 from nerf_edu.avatar.nearest import NearestTriangle
 from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from nerf_edu.train.checkpoint import save_checkpoint
 from nerf_edu.train.config import JsonConfig
 from nerf_edu.train.metrics import psnr, ssim
+from nerf_edu.train.runs import (
+    StepGuard,
+    lock_run_dir,
+    open_run,
+    prepare_run_dir,
+    read_checkpoint,
+    read_run_config,
+    restore,
+    snapshot,
+    take_step,
+    write_png,
+)
 
 __all__ = [
     "AVATAR_MODELS",
@@ -82,9 +94,10 @@ __all__ = [
 
 #: ``avatar``: INSTA's deformed field; ``static``: a NeRF on world points, no expression.
 AVATAR_MODELS = ("avatar", "static")
-#: Options that may change when a run is resumed.
+#: Options that may change when a run is resumed: bookkeeping, and the optimisation's batch
+#: and learning rate (what a NaN or out-of-memory stop asks to lower); not the model.
 RESUMABLE = {"steps", "device", "eval_every", "eval_frames", "checkpoint_every",
-             "keep_checkpoints", "workers"}
+             "keep_checkpoints", "workers", "lr", "batch_rays"}
 
 
 class AvatarError(ValueError):
@@ -123,30 +136,36 @@ class AvatarConfig(JsonConfig):
     workers: int = 2
 
     def __post_init__(self) -> None:
+        from nerf_edu.train.config import check_device, check_scene_size
+
         if isinstance(self.eval_frames, bool) or not isinstance(self.eval_frames, int) or \
                 self.eval_frames < 0:
             raise ValueError(f"eval_frames: must be an integer >= 0 (0 = every test frame), got "
-                             f"{self.eval_frames!r}")
-        for name in ("scene_size", "scene_frames", "n_samples", "steps", "batch_rays",
+                             f"{self.eval_frames!r}; use 0 or more")
+        for name in ("scene_frames", "n_samples", "steps", "batch_rays",
                      "eval_every", "checkpoint_every", "keep_checkpoints",
                      "workers", "scene_test"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+                raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
+                                 "integer >= 1")
+        check_scene_size("scene_size", self.scene_size)
         for name in ("lr", "lr_final", "threshold", "huber_delta"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: must be a positive number, got {value!r}")
+            if isinstance(value, bool) or not (isinstance(value, (int, float))
+                                               and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
+                                 "finite number > 0")
         if self.model not in AVATAR_MODELS:
-            raise ValueError(f"model: must be one of {AVATAR_MODELS}, got {self.model!r}")
+            raise ValueError(f"model: must be one of {AVATAR_MODELS}, got {self.model!r}; use "
+                             "one of those")
         if self.expression not in CONDITIONING:
             raise ValueError(f"expression: must be one of {CONDITIONING}, got "
-                             f"{self.expression!r}")
+                             f"{self.expression!r}; use one of those")
         if self.scene_frames < self.scene_test + 3:
             raise ValueError(f"scene_frames: needs at least scene_test + 3 = "
-                             f"{self.scene_test + 3} frames (train, val, test)")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"device: expected auto, cpu or cuda, got {self.device!r}")
+                             f"{self.scene_test + 3} frames (train, val, test); raise it")
+        check_device(self.device)
 
     @property
     def method(self) -> str:
@@ -418,13 +437,6 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _save_png(path: Path, image: torch.Tensor) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(_to_uint8(image)).save(path)
-
-
 def _to_uint8(image: torch.Tensor) -> np.ndarray:
     return (image.detach().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
@@ -433,27 +445,6 @@ def _side_by_side(truth: torch.Tensor, pred: torch.Tensor, gain: float = 4.0) ->
     """ground truth | prediction | error (|difference| × gain, grey) side by side."""
     err = ((pred - truth).abs().mean(-1, keepdim=True) * gain).clamp(0, 1).expand_as(pred)
     return torch.cat([truth, pred, err], dim=1)
-
-
-def _prepare_run_dir(config: AvatarConfig, run_dir: Path | None, resume: bool):
-    if run_dir is None:
-        if resume:
-            raise AvatarError("resume: needs the run folder (--out RUN)")
-        return None
-    has_run = (run_dir / "config.json").is_file()
-    if resume:
-        if not has_run:
-            raise AvatarError(f"{run_dir}: no config.json to resume; train without --resume")
-        saved = AvatarConfig.from_json(run_dir / "config.json").to_dict()
-        differ = [k for k, v in config.to_dict().items()
-                  if saved.get(k) != v and k not in RESUMABLE]
-        if differ:
-            raise AvatarError(f"{run_dir}/config.json: resume with a different config "
-                              f"({', '.join(differ)}); drop those options or use another --out")
-        return latest_checkpoint(run_dir / "checkpoints")
-    if has_run:
-        raise AvatarError(f"{run_dir}: already holds a run; pass --resume or another --out")
-    return None
 
 
 def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume: bool = False,
@@ -467,8 +458,11 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     this step as if interrupted.
     """
     run_dir = None if out is None else Path(out)
-    ckpt = _prepare_run_dir(config, run_dir, resume)
+    ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=AvatarError)
     device = _device(config.device)
+    # a damaged or foreign checkpoint stops here, before the (slow) sample preparation
+    state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
+                                                      device=device)
     static = config.model == "static"
     splits = load_avatar_data(config, show_progress)
     if data is None:
@@ -481,9 +475,6 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
                                       threshold=config.threshold, workers=config.workers,
                                       show_progress=show_progress)}
     train_data, test_data = data["train"].to(device), data["test"].to(device)
-    if run_dir is not None and not resume:
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        config.to_json(run_dir / "config.json")
 
     torch.manual_seed(config.seed)
     field = build_field(config, splits["train"]).to(device)
@@ -492,11 +483,8 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
                                  fused=device.type in ("cpu", "cuda"))
     generator = torch.Generator(device=device).manual_seed(config.seed)
     start, train_seconds, history = 0, 0.0, []
-    if ckpt is not None:
-        state = load_checkpoint(ckpt, map_location=device)
-        field.load_state_dict(state["field"])
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"].to("cpu"))
+    if state is not None:
+        restore(state, ckpt, {"field": field}, optimizer, generator)
         start, train_seconds = int(state["step"]), float(state["train_seconds"])
         path = run_dir / "metrics.json"
         history = [r for r in (Report.from_json(path).records if path.is_file() else [])
@@ -507,69 +495,80 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     colors = train_data.images.reshape(-1, 3)
     alphas = train_data.alpha.reshape(-1)
     pixel_global = train_data.ray_frame * (h * w) + train_data.ray_pixel
-    samples_since, seconds_since = 0, 0.0
-    bar = progress(range(start + 1, config.steps + 1), desc=config.method,
-                   disable=not show_progress, initial=start, total=config.steps)
-    for step in bar:
-        if until is not None and step > until:
-            break
-        with Stopwatch() as sw:
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate(config, step)
-            # sample rays (only rays that reach the mesh band: the others are background)
-            rays = torch.randint(n_rays, (config.batch_rays,), generator=generator,
-                                 device=device)
-            pts, dirs, local, deltas, t, expr = _gather(
-                train_data, rays, static, generator if config.jitter else None)
-            if config.random_background:
-                bg = torch.rand(len(rays), 3, generator=generator, device=device)
-            else:
-                bg = torch.ones(len(rays), 3, device=device)
-            a = alphas[pixel_global[rays]][:, None]
-            target = colors[pixel_global[rays]] * a + bg * (1 - a)
-            # query the field at the kept canonical samples + composite
-            out = render_samples(field, pts, dirs, local, deltas, t, len(rays), expr, bg)
-            # loss: Huber photometric + mask
-            loss = F.huber_loss(out.rgb, target, delta=config.huber_delta) + \
-                config.mask_weight * torch.mean((out.opacity - a[:, 0]) ** 2)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            loss_value = loss.item()
-        train_seconds += sw.seconds
-        seconds_since += sw.seconds
-        samples_since += len(local)
-        if not math.isfinite(loss_value):
-            raise AvatarError(f"step {step}: loss is {loss_value}; lower --lr (now {config.lr})")
-        if step % config.eval_every == 0 or step == config.steps:
-            final = step == config.steps
-            ev = evaluate_avatar(field, test_data, static,
-                                 frames=None if final or not config.eval_frames
-                                 else config.eval_frames)
-            rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"], ssim=ev["ssim"],
-                         step=step, loss=loss_value, split="test", frames=ev["frames"],
-                         samples=len(local), samples_per_second=samples_since
-                         / max(seconds_since, 1e-12), eval_seconds=ev["seconds"],
-                         dropped_fraction=data["train"].stats["dropped"],
-                         prepare_seconds=data["train"].stats["seconds"])
-            history.append(rec)
-            samples_since, seconds_since = 0, 0.0
-            bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
-            if log is not None:
-                log(f"step {step:6d}  {train_seconds:7.1f} s  test PSNR {ev['psnr']:6.2f} dB  "
-                    f"SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
-            if run_dir is not None:
-                _save_png(run_dir / "renders" / f"step_{step:07d}.png",
-                          _side_by_side(_target(test_data, 0).cpu(), ev["images"][0]))
-        if run_dir is not None and (step % config.checkpoint_every == 0 or step == config.steps):
-            save_checkpoint(run_dir / "checkpoints", step, {
-                "field": field.state_dict(), "optimizer": optimizer.state_dict(),
-                "generator": generator.get_state(), "train_seconds": train_seconds,
-                "config": config.to_json()}, keep=config.keep_checkpoints)
+
+    def one_step(batch_rays: int):
+        # sample rays (only rays that reach the mesh band: the others are background)
+        rays = torch.randint(n_rays, (batch_rays,), generator=generator, device=device)
+        pts, dirs, local, deltas, t, expr = _gather(
+            train_data, rays, static, generator if config.jitter else None)
+        if config.random_background:
+            bg = torch.rand(len(rays), 3, generator=generator, device=device)
+        else:
+            bg = torch.ones(len(rays), 3, device=device)
+        a = alphas[pixel_global[rays]][:, None]
+        target = colors[pixel_global[rays]] * a + bg * (1 - a)
+        # query the field at the kept canonical samples + composite
+        out = render_samples(field, pts, dirs, local, deltas, t, len(rays), expr, bg)
+        # loss: Huber photometric + mask
+        loss = F.huber_loss(out.rgb, target, delta=config.huber_delta) + \
+            config.mask_weight * torch.mean((out.opacity - a[:, 0]) ** 2)
+        # step, unless the loss or a gradient is not finite
+        return len(local), loss.item(), take_step(loss, optimizer)
+
+    checkpoints = None if run_dir is None else run_dir / "checkpoints"
+    guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=AvatarError, log=log,
+                      lr=config.lr)
+    with lock_run_dir(run_dir, AvatarError):
+        if run_dir is not None and not resume:
+            checkpoints.mkdir(parents=True, exist_ok=True)
+            config.to_json(run_dir / "config.json")
+        samples_since, seconds_since = 0, 0.0
+        bar = progress(range(start + 1, config.steps + 1), desc=config.method,
+                       disable=not show_progress, initial=start, total=config.steps)
+        for step in bar:
+            if until is not None and step > until:
+                break
+            with Stopwatch() as sw:
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate(config, step)
+                # one step; out of memory: the guard halves the batch and tries again
+                n_samples, loss_value, skipped = guard.run(step, one_step)
+            guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
+            train_seconds += sw.seconds
+            seconds_since += sw.seconds
+            samples_since += n_samples
+            if step % config.eval_every == 0 or step == config.steps:
+                final = step == config.steps
+                ev = evaluate_avatar(field, test_data, static,
+                                     frames=None if final or not config.eval_frames
+                                     else config.eval_frames)
+                rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"],
+                             ssim=ev["ssim"], step=step,
+                             loss=loss_value if math.isfinite(loss_value) else None,
+                             split="test", frames=ev["frames"], samples=n_samples,
+                             samples_per_second=samples_since / max(seconds_since, 1e-12),
+                             eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
+                             skipped_steps=guard.skipped_steps,
+                             dropped_fraction=data["train"].stats["dropped"],
+                             prepare_seconds=data["train"].stats["seconds"])
+                history.append(rec)
+                samples_since, seconds_since = 0, 0.0
+                bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
+                if log is not None:
+                    log(f"step {step:6d}  {train_seconds:7.1f} s  test PSNR {ev['psnr']:6.2f} "
+                        f"dB  SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
+                if run_dir is not None:
+                    write_png(run_dir / "renders" / f"step_{step:07d}.png",
+                              _side_by_side(_target(test_data, 0).cpu(), ev["images"][0]))
+            if run_dir is not None and (step % config.checkpoint_every == 0
+                                        or step == config.steps):
+                save_checkpoint(checkpoints, step, snapshot({"field": field}, optimizer,
+                                                            generator, train_seconds, config),
+                                keep=config.keep_checkpoints)
+                Report("avatar-train", history).to_json(run_dir / "metrics.json")
+        bar.close()
+        if run_dir is not None:
             Report("avatar-train", history).to_json(run_dir / "metrics.json")
-    bar.close()
-    if run_dir is not None:
-        Report("avatar-train", history).to_json(run_dir / "metrics.json")
     return AvatarResult(config, history, field, run_dir, data, train_seconds)
 
 
@@ -580,19 +579,12 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
 
 def load_avatar_run(run_dir: str | Path, device: str = "auto"):
     """``(config, field, splits, state)`` of a run folder, from its newest checkpoint."""
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise AvatarError(f"{run_dir}: not a run folder (no config.json); pass the --out of a "
-                          "`nerf-edu train` run")
-    config = AvatarConfig.from_json(run_dir / "config.json")
-    ckpt = latest_checkpoint(run_dir / "checkpoints")
-    if ckpt is None:
-        raise AvatarError(f"{run_dir}/checkpoints: no checkpoint yet; train longer first")
     dev = _device(device)
-    state = load_checkpoint(ckpt, map_location=dev)
+    config, ckpt, state = open_run(run_dir, AvatarConfig, resumable=RESUMABLE,
+                                   error=AvatarError, device=dev)
     splits = load_avatar_data(config, show_progress=False)
     field = build_field(config, splits["train"])
-    field.load_state_dict(state["field"])
+    restore(state, ckpt, {"field": field})
     return config, field.to(dev).eval(), splits, state
 
 
@@ -641,7 +633,7 @@ def render_avatar_run(run_dir: str | Path, *, reenact: str | Path | None = None,
         image, _ = render_frame(field, data, j, config.model == "static")
         panel = _side_by_side(_target(data, j).to(image.device), image)
         path = folder / f"{name}_{j:03d}.png"
-        _save_png(path, panel)
+        write_png(path, panel)
         paths.append(path)
         frames.append(_to_uint8(panel))
     gif = folder / f"{name}.gif"
@@ -699,7 +691,7 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
         Path(options["data"]).name if options.get("data") else "avatar")
     base = {}
     if resume and (run / "config.json").is_file():
-        base = AvatarConfig.from_json(run / "config.json").to_dict()
+        base = read_run_config(AvatarConfig, run, AvatarError).to_dict()
     config = AvatarConfig.from_dict({**base, **options})
     log(f"AvatarConfig({', '.join(f'{k}={v!r}' for k, v in config.to_dict().items())})")
     result = train_avatar(config, out=run, resume=resume, log=log, show_progress=show_progress)

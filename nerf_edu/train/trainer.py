@@ -16,7 +16,10 @@ optimiser, the occupancy-grid update, how a batch of rays is rendered) is the mo
 Runs are deterministic on the CPU for a given seed: every random draw (batches, stratified
 jitter, inverse-CDF samples, occupancy-grid cells) comes from one ``torch.Generator`` whose state
 is checkpointed with every entry of the model's ``fields`` (the occupancy grid's buffers
-included), so ``resume`` continues bit for bit.
+included), so ``resume`` continues bit for bit — also after a SIGKILL. On CUDA a few kernels
+add with atomics and runs agree only within the noise of the seed (see
+:mod:`nerf_edu.train.runs`, which also holds the checks for damaged or foreign checkpoints, the
+NaN and out-of-memory handling of a step, and the run-folder lock).
 """
 
 from __future__ import annotations
@@ -30,11 +33,22 @@ import numpy as np
 import torch
 
 from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from nerf_edu.train.checkpoint import save_checkpoint
 from nerf_edu.train.config import TrainConfig
 from nerf_edu.train.metrics import psnr, ssim
 from nerf_edu.train.models import model_spec, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
+from nerf_edu.train.runs import (
+    StepGuard,
+    lock_run_dir,
+    open_run,
+    prepare_run_dir,
+    read_checkpoint,
+    restore,
+    snapshot,
+    take_step,
+    write_png,
+)
 
 __all__ = [
     "TrainError",
@@ -49,9 +63,10 @@ __all__ = [
     "train",
 ]
 
-#: Options that may change when a run is resumed (they do not change what is learned).
+#: Options that may change when a run is resumed: bookkeeping, and the optimisation's batch
+#: and learning rate (what a NaN or out-of-memory stop asks to lower); not the model.
 RESUMABLE = {"steps", "device", "eval_every", "checkpoint_every", "keep_checkpoints",
-             "chunk_rays", "strict"}
+             "chunk_rays", "strict", "lr", "batch_rays"}
 
 
 class TrainError(ValueError):
@@ -117,14 +132,6 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr * (config.lr_final / config.lr) ** (min(step, config.steps) / config.steps)
 
 
-def _save_png(path: Path, image: torch.Tensor) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arr = (image.detach().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-    Image.fromarray(arr).save(path)
-
-
 @torch.no_grad()
 def evaluate(
     fields: dict, image_set, aabb: torch.Tensor, config: TrainConfig, *,
@@ -158,34 +165,6 @@ def evaluate(
             "mse": float(np.mean(mses)), "views": n, "seconds": sw.seconds, "images": images,
             "samples": samples / max(n, 1),
             "skipped_fraction": skipped_fraction(evaluated, dense)}
-
-
-def _check_resume(config: TrainConfig, run_dir: Path) -> None:
-    saved = TrainConfig.from_json(run_dir / "config.json").to_dict()
-    differ = [k for k, v in config.to_dict().items() if saved.get(k) != v and k not in RESUMABLE]
-    if differ:
-        detail = ", ".join(f"{k}: run has {saved.get(k)!r}, asked {getattr(config, k)!r}"
-                           for k in differ)
-        raise TrainError(f"{run_dir}/config.json: resume with a different config ({detail}); "
-                         "drop those options or start a new --out")
-
-
-def _prepare_run_dir(config: TrainConfig, run_dir: Path | None, resume: bool):
-    """Create the run folder (or check it for resuming); returns the checkpoint to resume."""
-    if run_dir is None:
-        if resume:
-            raise TrainError("resume: needs the run folder (--out RUN)")
-        return None
-    has_run = (run_dir / "config.json").is_file()
-    if resume:
-        if not has_run:
-            raise TrainError(f"{run_dir}: no config.json to resume; train without --resume first")
-        _check_resume(config, run_dir)
-        return latest_checkpoint(run_dir / "checkpoints")
-    if has_run:
-        raise TrainError(f"{run_dir}: already holds a run; pass --resume to continue it or "
-                         "choose another --out")
-    return None
 
 
 def _random_background_alphas(config: TrainConfig, data, device) -> torch.Tensor | None:
@@ -248,102 +227,100 @@ def train(
     a later call with ``resume=True`` continues.
     """
     run_dir = None if out is None else Path(out)
-    ckpt = _prepare_run_dir(config, run_dir, resume)
+    ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=TrainError)
     device = resolve_device(config.device)
+    # a damaged or foreign checkpoint stops here, before anything is loaded or written
+    state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
+                                                      device=device)
     data = dataset if dataset is not None else load_dataset(config)
     spec = model_spec(config.model)
     torch.manual_seed(config.seed)
     fields = {k: (f.to(device) if f is not None else None)
               for k, f in build_fields(config, data.aabb, data.aabb_scale).items()}
-    if run_dir is not None and not resume:  # only once data and model built: no empty runs
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        config.to_json(run_dir / "config.json")
     optimizer = spec.optimizer(config, fields)
     generator = torch.Generator(device=device).manual_seed(config.seed)
+    start, train_seconds, history = 0, 0.0, []
+    if state is not None:
+        restore(state, ckpt, fields, optimizer, generator)
+        start, train_seconds = int(state["step"]), float(state["train_seconds"])
+        history = [r for r in _read_history(run_dir) if r.get("step", 0) <= start]
     aabb, background = data.aabb.to(device), data.background.to(device)
-
     origins, directions, colors = (x.to(device) for x in data.train.all_rays())
     near, far = ray_bounds(origins, directions, aabb, config.near_min)
     alphas = _random_background_alphas(config, data, device)
 
-    start, train_seconds, history = 0, 0.0, []
-    if ckpt is not None:
-        state = load_checkpoint(ckpt, map_location=device)
-        for name, f in fields.items():
-            if f is not None:
-                f.load_state_dict(state["fields"][name])
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"].to("cpu"))
-        start, train_seconds = int(state["step"]), float(state["train_seconds"])
-        history = [r for r in _read_history(run_dir) if r.get("step", 0) <= start]
+    def one_step(n_rays: int):
+        # sample rays
+        idx = torch.randint(origins.shape[0], (n_rays,), generator=generator, device=device)
+        target, bg = _targets(colors, idx, background, alphas, generator)
+        # query field + composite (nerf: coarse, then fine from the coarse weights;
+        # ngp / voxel: march occupied cells, terminate early, composite packed samples)
+        batch = spec.render_batch(config, fields, origins[idx], directions[idx], near[idx],
+                                  far[idx], background=bg, generator=generator)
+        # loss: photometric error of every render (NeRF eq. 6: coarse + fine)
+        loss = torch.mean((batch.predictions[0] - target) ** 2)
+        for rgb in batch.predictions[1:]:
+            loss = loss + torch.mean((rgb - target) ** 2)
+        # step, unless the loss or a gradient is not finite
+        return batch, loss.item(), take_step(loss, optimizer)
 
-    samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
-    bar = progress(range(start + 1, config.steps + 1), desc=config.method,
-                   disable=not show_progress, initial=start, total=config.steps)
-    for step in bar:
-        if until is not None and step > until:
-            break
-        with Stopwatch() as sw:
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate(config, step)
-            # the model's own bookkeeping (grid models: refresh the occupancy grid)
-            spec.before_step(config, fields, step, generator)
-            # sample rays
-            idx = torch.randint(origins.shape[0], (config.batch_rays,), generator=generator,
-                                device=device)
-            target, bg = _targets(colors, idx, background, alphas, generator)
-            # query field + composite (nerf: coarse, then fine from the coarse weights;
-            # ngp / voxel: march occupied cells, terminate early, composite packed samples)
-            batch = spec.render_batch(config, fields, origins[idx], directions[idx], near[idx],
-                                      far[idx], background=bg, generator=generator)
-            # loss: photometric error of every render (NeRF eq. 6: coarse + fine)
-            loss = torch.mean((batch.predictions[0] - target) ** 2)
-            for rgb in batch.predictions[1:]:
-                loss = loss + torch.mean((rgb - target) ** 2)
-            # step (a batch whose rays all missed the occupied cells has nothing to learn)
-            optimizer.zero_grad(set_to_none=True)
-            if loss.requires_grad:
-                loss.backward()
-                optimizer.step()
-            loss_value = loss.item()  # also synchronises the device for the timer
-        train_seconds += sw.seconds
-        seconds_since += sw.seconds
-        samples_since += batch.samples
-        evaluated_since += batch.samples_evaluated
-        dense_since += batch.samples_dense
-        if not math.isfinite(loss_value):
-            raise TrainError(f"step {step}: loss is {loss_value}; lower --lr (now {config.lr})")
+    checkpoints = None if run_dir is None else run_dir / "checkpoints"
+    guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=TrainError, log=log,
+                      lr=config.lr)
+    with lock_run_dir(run_dir, TrainError):
+        if run_dir is not None and not resume:  # only once data and model built: no empty runs
+            checkpoints.mkdir(parents=True, exist_ok=True)
+            config.to_json(run_dir / "config.json")
+        samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
+        bar = progress(range(start + 1, config.steps + 1), desc=config.method,
+                       disable=not show_progress, initial=start, total=config.steps)
+        for step in bar:
+            if until is not None and step > until:
+                break
+            with Stopwatch() as sw:
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate(config, step)
+                # the model's own bookkeeping (grid models: refresh the occupancy grid)
+                spec.before_step(config, fields, step, generator)
+                # one step; out of memory: the guard halves the batch and tries again
+                batch, loss_value, skipped = guard.run(step, one_step)
+            guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
+            train_seconds += sw.seconds
+            seconds_since += sw.seconds
+            samples_since += batch.samples
+            evaluated_since += batch.samples_evaluated
+            dense_since += batch.samples_dense
 
-        # log: evaluate held-out views, write metrics, renders and a checkpoint
-        if step % config.eval_every == 0 or step == config.steps:
-            ev = evaluate(fields, data.val, aabb, config, views=config.eval_views,
-                          background=background, device=device)
-            rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"], ssim=ev["ssim"],
-                         step=step, loss=loss_value, split="val", views=ev["views"],
-                         samples=batch.samples, samples_per_second=samples_since
-                         / max(seconds_since, 1e-12), eval_seconds=ev["seconds"],
-                         skipped_fraction=skipped_fraction(evaluated_since, dense_since),
-                         **spec.log_stats(config, fields))
-            history.append(rec)
-            samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
-            bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
-            if log is not None:
-                log(f"step {step:6d}  {train_seconds:7.1f} s  val PSNR {ev['psnr']:6.2f} dB  "
-                    f"SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
-            if run_dir is not None:
-                _save_png(run_dir / "renders" / f"step_{step:07d}.png",
-                          torch.cat([ev["images"][0], data.val.images[0]], dim=1))
-        if run_dir is not None and (step % config.checkpoint_every == 0 or step == config.steps):
-            save_checkpoint(run_dir / "checkpoints", step, {
-                "fields": {k: f.state_dict() for k, f in fields.items() if f is not None},
-                "optimizer": optimizer.state_dict(),
-                "generator": generator.get_state(),
-                "train_seconds": train_seconds,
-                "config": config.to_json(),
-            }, keep=config.keep_checkpoints)
-            _write_metrics(run_dir, history)
-    bar.close()
-    _write_metrics(run_dir, history)
+            # log: evaluate held-out views, write metrics, renders and a checkpoint
+            if step % config.eval_every == 0 or step == config.steps:
+                ev = evaluate(fields, data.val, aabb, config, views=config.eval_views,
+                              background=background, device=device)
+                rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"],
+                             ssim=ev["ssim"], step=step,
+                             loss=loss_value if math.isfinite(loss_value) else None,
+                             split="val", views=ev["views"], samples=batch.samples,
+                             samples_per_second=samples_since / max(seconds_since, 1e-12),
+                             eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
+                             skipped_steps=guard.skipped_steps,
+                             skipped_fraction=skipped_fraction(evaluated_since, dense_since),
+                             **spec.log_stats(config, fields))
+                history.append(rec)
+                samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
+                bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
+                if log is not None:
+                    log(f"step {step:6d}  {train_seconds:7.1f} s  val PSNR {ev['psnr']:6.2f} dB"
+                        f"  SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
+                if run_dir is not None:
+                    write_png(run_dir / "renders" / f"step_{step:07d}.png",
+                              torch.cat([ev["images"][0], data.val.images[0]], dim=1))
+            if run_dir is not None and (step % config.checkpoint_every == 0
+                                        or step == config.steps):
+                save_checkpoint(checkpoints, step, snapshot(fields, optimizer, generator,
+                                                            train_seconds, config),
+                                keep=config.keep_checkpoints)
+                _write_metrics(run_dir, history)
+        bar.close()
+        _write_metrics(run_dir, history)
     return TrainResult(config, history, fields, run_dir, data, train_seconds)
 
 
@@ -354,21 +331,14 @@ def train(
 
 def load_run(run_dir: str | Path, device: str = "auto", dataset=None):
     """``(config, fields, dataset, state)`` of a run folder, from its newest checkpoint."""
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise TrainError(f"{run_dir}: not a run folder (no config.json); pass the --out of a "
-                         "`nerf-edu train` run")
-    config = TrainConfig.from_json(run_dir / "config.json")
-    ckpt = latest_checkpoint(run_dir / "checkpoints")
-    if ckpt is None:
-        raise TrainError(f"{run_dir}/checkpoints: no checkpoint yet; train longer first")
     dev = resolve_device(device)
-    state = load_checkpoint(ckpt, map_location=dev)
+    config, ckpt, state = open_run(run_dir, TrainConfig, resumable=RESUMABLE, error=TrainError,
+                                   device=dev)
     data = dataset if dataset is not None else load_dataset(config)
     fields = build_fields(config, data.aabb, data.aabb_scale)
-    for name, f in fields.items():
+    restore(state, ckpt, fields)
+    for f in fields.values():
         if f is not None:
-            f.load_state_dict(state["fields"][name])
             f.to(dev).eval()
     return config, fields, data, state
 
@@ -404,7 +374,7 @@ def render_run(run_dir: str | Path, split: str = "test", out: str | Path | None 
     paths = []
     for i, image in enumerate(ev["images"]):
         path = folder / f"{split}_{i:03d}.png"
-        _save_png(path, image)
+        write_png(path, image)
         paths.append(path)
     (folder / "views.json").write_text(json.dumps(
         {"step": int(state["step"]), "psnr": ev["psnr"], "ssim": ev["ssim"],
