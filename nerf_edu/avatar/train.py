@@ -247,8 +247,10 @@ def prepare_split(split: InstaSplit, *, n_samples: int = 32,
     frames = list(range(len(split))) if frames is None else [int(f) for f in frames]
     path = _cache_file(split, frames, n_samples, threshold) if cache else None
     if path is not None and path.is_file():
-        state = torch.load(path, weights_only=True)
-        return PreparedSplit(**state)
+        try:
+            return PreparedSplit(**torch.load(path, weights_only=True))
+        except Exception:  # a damaged cache entry (it is only a cache) is computed again
+            path.unlink(missing_ok=True)
     canon = triangle_frames(split.canonical, split.triangles)
     hw = split.intrinsics.h * split.intrinsics.w
     with Stopwatch() as sw, ThreadPoolExecutor(max(1, workers)) as pool:
@@ -637,7 +639,9 @@ def render_avatar_run(run_dir: str | Path, *, reenact: str | Path | None = None,
         paths.append(path)
         frames.append(_to_uint8(panel))
     gif = folder / f"{name}.gif"
-    iio.imwrite(gif, np.stack(frames), duration=1000 / fps, loop=0)
+    tmp = gif.with_name(f".{gif.name}.tmp")
+    iio.imwrite(tmp, np.stack(frames), duration=1000 / fps, loop=0, extension=".gif")
+    os.replace(tmp, gif)
     paths.append(gif)
     return paths
 

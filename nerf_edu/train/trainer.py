@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -376,8 +377,10 @@ def render_run(run_dir: str | Path, split: str = "test", out: str | Path | None 
         path = folder / f"{split}_{i:03d}.png"
         write_png(path, image)
         paths.append(path)
-    (folder / "views.json").write_text(json.dumps(
-        {"step": int(state["step"]), "psnr": ev["psnr"], "ssim": ev["ssim"],
-         "files": [str(p.name) for p in paths]}, indent=2) + "\n")
+    tmp = folder / ".views.json.tmp"
+    tmp.write_text(json.dumps({"step": int(state["step"]), "psnr": ev["psnr"],
+                               "ssim": ev["ssim"], "files": [str(p.name) for p in paths]},
+                              indent=2) + "\n")
+    os.replace(tmp, folder / "views.json")
     return paths
 
