@@ -436,3 +436,23 @@ def test_nan_in_the_avatar_trainer_stops_cleanly(tmp_path, monkeypatch):
         train_avatar(config, out=tmp_path / "run", show_progress=False)
     assert [p.name for p in list_checkpoints(tmp_path / "run" / "checkpoints")] == [
         "step_0000004.pt"]
+
+
+@pytest.mark.parametrize("damage, needle", [
+    pytest.param(_truncate, "unreadable checkpoint", id="truncated"),
+    pytest.param(lambda run, other: shutil.copy(_newest(other["nerf"]), run / "checkpoints"
+                                                / "step_0000099.pt"),
+                 "a checkpoint of a NeRF / grid run (--model nerf), not of this AvatarConfig "
+                 "run (--model avatar)", id="nerf-checkpoint"),
+])
+@pytest.mark.parametrize("command", ["resume", "eval"])
+def test_avatar_run_with_a_damaged_or_foreign_checkpoint(tmp_path, capsys, reference, damage,
+                                                         needle, command):
+    run = tmp_path / "run"
+    shutil.copytree(reference["avatar"], run)
+    damage(run, reference)
+    before = _snapshot(run)
+    argv = ["train", "--out", str(run), "--resume", "--steps", "12"] if command == "resume" \
+        else ["eval", str(run), "--device", "cpu"]
+    assert needle in _one_line_error(capsys, argv)
+    assert _snapshot(run) == before
