@@ -7,6 +7,7 @@ status 2, never as a Python traceback.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -261,26 +262,145 @@ def _cmd_scene(args: argparse.Namespace) -> int:
         for name, text in _HEAD_SCENES.items():
             print(f"{name:10s} {text}")
         return 0
-    if args.name in _HEAD_SCENES and args.out:
-        if args.size < 1 or args.frames < 3:
-            raise UserError("--size and --frames: need a positive size and at least 3 frames")
+    if args.name in _HEAD_SCENES and args.out:  # --size and --frames: see _check_options
         return _cmd_scene_head(args)
     if not args.name or not args.out:
         raise UserError("scene make: needs NAME and --out DIR, e.g. "
                         "`nerf-edu scene make shapes --out data/shapes`")
     if args.name not in SCENES:
-        raise UserError(f"scene: unknown name '{args.name}'; available: {', '.join(SCENES)}")
-    if args.size < 1:
-        raise UserError(f"--size: must be a positive number of pixels, got {args.size}")
+        raise UserError(f"scene: unknown name '{args.name}'; use one of "
+                        f"{', '.join([*SCENES, *_HEAD_SCENES])} (`nerf-edu scene list`)")
     root = write_scene(args.name, args.out, size=args.size)
     print(load_transforms(root).summary())
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# Option checks: every unusable option is a one-line UserError naming it and the fix
+# --------------------------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line (a :class:`UserError` naming the option and the fix)
+    instead of the usage text and ``SystemExit``."""
+
+    def error(self, message: str):
+        message = message.removeprefix("argument ")
+        if message.startswith("unrecognized arguments:"):
+            raise UserError(self._unrecognized(message))
+        if "invalid choice" in message:
+            raise UserError(f"{message}; use one of those")
+        if ";" in message:  # a type function's message already says what to write
+            raise UserError(message)
+        raise UserError(f"{message}; run `{self.prog} --help` to list the options")
+
+    def _unrecognized(self, message: str) -> str:
+        import difflib
+
+        unknown = next((w for w in message.split(":", 1)[1].split() if w.startswith("-")), "")
+        options = {}  # option string -> the command that has it
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    for a in sub._actions:
+                        options.update({o: f"{self.prog} {name}" for o in a.option_strings})
+        near = difflib.get_close_matches(unknown.split("=")[0], list(options), n=1)
+        if near:
+            return (f"{message}; use {near[0]} (`{options[near[0]]} --help` lists the "
+                    "options)")
+        return f"{message}; run `{self.prog} COMMAND --help` to list the options"
+
+
+def _whole(text: str) -> int:
+    """An integer option as written in digits (``1e9`` is refused, with the digits to write)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    hint = (f"write {int(value)}" if math.isfinite(value) and value == int(value)
+            else "write an integer such as 500")
+    raise argparse.ArgumentTypeError(f"'{text}' is not a whole number; {hint}")
+
+
+def _real(text: str) -> float:
+    """A number option (``nan`` and ``inf`` parse; the configs refuse them by name)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number; write one such as "
+                                         "0.01") from None
+
+
+#: `nerf-edu train` flags that only the NeRF trainer (nerf / ngp / voxel) reads, and options
+#: that only the avatar trainer reads: given to the other trainer they would be ignored.
+_NERF_ONLY_FLAGS = {"strict": "--strict", "allow_outside_paths": "--allow-outside-paths",
+                    "no_occupancy": "--no-occupancy", "random_background": "--random-background"}
+_AVATAR_ONLY = ("expression", "n_samples", "scene_frames")
+
+
+def _check_folder_option(flag: str, path: str | None) -> None:
+    if path is not None and Path(path).exists() and not Path(path).is_dir():
+        raise UserError(f"{flag}: '{path}' is a file, not a folder; pass a folder (it is "
+                        "created when missing)")
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse options that cannot work before a command starts (nothing is read or written
+    yet): an --out that is a file, --data that is neither a folder nor a JSON file, options of
+    the other trainer, a --reenact folder that is not INSTA, scene sizes out of range."""
+    from nerf_edu.train.config import MAX_SCENE_SIZE
+
+    if args.command == "train":
+        _check_folder_option("--out", args.out)
+        if args.data is not None and Path(args.data).is_file() and \
+                Path(args.data).suffix != ".json":
+            raise UserError(f"--data: '{args.data}' is a file, not a dataset folder; point "
+                            "--data at the folder that holds transforms.json (or the INSTA "
+                            "files)")
+        if _wants_avatar(args):
+            given = [flag for k, flag in _NERF_ONLY_FLAGS.items()
+                     if getattr(args, k) not in (None, False)]
+            if given:
+                raise UserError(f"{given[0]}: not an option of the avatar trainer (INSTA "
+                                "folders, the built-in head); drop it")
+        else:
+            given = [k for k in _AVATAR_ONLY if getattr(args, k) is not None]
+            if given:
+                flag = "--" + given[0].replace("_", "-")
+                raise UserError(f"{flag}: an option of the avatar trainer only (--data "
+                                "INSTA_DIR, or no --data/--scene); drop it for --model "
+                                "nerf|ngp|voxel")
+    elif args.command == "render":
+        _check_folder_option("--out", args.out)
+        if args.reenact is not None:
+            from nerf_edu.avatar.train import is_avatar_run, is_insta_folder
+
+            if not is_insta_folder(args.reenact):
+                raise UserError(f"--reenact: '{args.reenact}' is not an INSTA folder (no "
+                                "transforms_train.json and canonical.obj); pass one, e.g. "
+                                "written by `nerf-edu scene make head --out DIR`")
+            if (Path(args.run) / "config.json").is_file() and not is_avatar_run(args.run):
+                raise UserError(f"--reenact: {args.run} is not an avatar run; only avatar "
+                                "runs can be driven by a new expression sequence: drop "
+                                "--reenact, or pass a run trained on an INSTA folder")
+    elif args.command == "scene" and args.action == "make":
+        _check_folder_option("--out", args.out)
+        if not 1 <= args.size <= MAX_SCENE_SIZE:
+            raise UserError(f"--size: must be a whole number of pixels in 1..{MAX_SCENE_SIZE}, "
+                            f"got {args.size}; use e.g. 64")
+        if args.name in _HEAD_SCENES and args.frames < 3:
+            raise UserError(f"--frames: need at least 3 frames (train, val, test), got "
+                            f"{args.frames}; use e.g. 100")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from nerf_edu import __version__, bench
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="nerf-edu", description="nerf-edu: volume rendering from first principles."
     )
     parser.add_argument("--version", action="version", version=f"nerf-edu {__version__}")
@@ -313,12 +433,13 @@ def build_parser() -> argparse.ArgumentParser:
                          default=None, help="train on a random background colour per ray "
                          "(default: on for ngp / voxel when the images have alpha)")
     for name, (kind, text) in _TRAIN_OPTIONS.items():
-        p_train.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, help=text)
+        p_train.add_argument("--" + name.replace("_", "-"), dest=name, help=text,
+                             type={int: _whole, float: _real}.get(kind, kind))
     p_train.add_argument("--expression", choices=("mouth", "everywhere", "none"),
                          help="avatar: where the expression code is fed (mouth = INSTA)")
-    p_train.add_argument("--n-samples", dest="n_samples", type=int,
+    p_train.add_argument("--n-samples", dest="n_samples", type=_whole,
                          help="avatar: samples per ray before the mesh-distance skip")
-    p_train.add_argument("--scene-frames", dest="scene_frames", type=int,
+    p_train.add_argument("--scene-frames", dest="scene_frames", type=_whole,
                          help="avatar: frames of the built-in head sequence")
     p_train.set_defaults(func=_cmd_train)
 
@@ -339,8 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_scene.add_argument("action", choices=("list", "make"))
     p_scene.add_argument("name", nargs="?", help="scene name (for make)")
     p_scene.add_argument("--out", metavar="DIR", help="folder to write (for make)")
-    p_scene.add_argument("--size", type=int, default=64, help="image size in pixels (64)")
-    p_scene.add_argument("--frames", type=int, default=100,
+    p_scene.add_argument("--size", type=_whole, default=64, help="image size in pixels (64)")
+    p_scene.add_argument("--frames", type=_whole, default=100,
                          help="head / ict-head: frames of the sequence (100; last 20%% = test)")
     p_scene.add_argument("--ict", metavar="PATH",
                          help="ict-head: the ICT-FaceKit archive ict_face_model.npz "
@@ -351,11 +472,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+        _check_options(args)
+    except UserError as err:
+        print(f"nerf-edu: error: {err}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except UserError as err:
         print(f"nerf-edu: error: {err}", file=sys.stderr)
+        return 2
+    except (RuntimeError, MemoryError) as err:  # out of memory outside a training step
+        from nerf_edu.train.runs import is_out_of_memory
+
+        if not is_out_of_memory(err):
+            raise
+        first = (str(err).splitlines() or [type(err).__name__])[0][:120]
+        print(f"nerf-edu: error: out of memory ({first}); finished files and checkpoints are "
+              "kept; use smaller images or batches, or another --device", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         resume = " (the last checkpoint is kept: continue with --resume)" \

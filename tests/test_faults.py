@@ -456,3 +456,19 @@ def test_avatar_run_with_a_damaged_or_foreign_checkpoint(tmp_path, capsys, refer
         else ["eval", str(run), "--device", "cpu"]
     assert needle in _one_line_error(capsys, argv)
     assert _snapshot(run) == before
+
+
+def test_out_of_memory_outside_a_step_is_one_line(tmp_path, capsys, reference, monkeypatch):
+    import nerf_edu.train.trainer as trainer
+
+    def evaluate(*args, **kwargs):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:118] DefaultCPUAllocator: can't "
+                           "allocate memory: you tried to allocate 68719476736 bytes.")
+
+    run = tmp_path / "run"
+    shutil.copytree(reference["nerf"], run)
+    before = _snapshot(run)
+    monkeypatch.setattr(trainer, "evaluate", evaluate)
+    err = _one_line_error(capsys, ["eval", str(run), "--device", "cpu"])
+    assert err.startswith("nerf-edu: error: out of memory ([enforce fail")
+    assert _snapshot(run) == before
