@@ -21,7 +21,9 @@ by ``mesh_path`` (INSTA sorts them so); the test split is the last frames of the
 are metres (FLAME's). Names are zero-padded, so that sorting by name is sorting by frame.
 
 Every problem with the files is a :class:`nerf_edu.data.DatasetError` whose one-line message
-names the file, the field and the fix.
+names the file, the field and the fix. As in :mod:`nerf_edu.data.transforms`, no file outside the
+folder is read because a transforms file names it (``..``, an absolute path or a symbolic link
+leading out): every path a frame lists is refused unless ``load_insta(..., allow_outside=True)``.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ __all__ = [
     "SPLITS",
     "InstaSplit",
     "camera_fields",
+    "degenerate_triangles",
     "load_insta",
     "read_obj",
     "write_frame_files",
@@ -285,7 +288,7 @@ def _number(value, file, field, *, positive=True) -> float:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or (positive and value <= 0):
         kind = "a positive number" if positive else "a finite number"
-        raise DatasetError(f"{where(file, field)}: must be {kind}, got {value!r}")
+        raise DatasetError(f"{where(file, field)}: must be {kind}, got {value!r}; write {kind}")
     return float(value)
 
 
@@ -294,8 +297,10 @@ def _intrinsics(meta: dict, file: Path) -> Intrinsics:
         if key not in meta:
             raise DatasetError(f"{where(file, key)}: missing; write the image size in pixels")
         value = meta[key]
-        if not (isinstance(value, (int, float)) and float(value).is_integer() and value > 0):
-            raise DatasetError(f"{where(file, key)}: must be a positive integer, got {value!r}")
+        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
+                                           and float(value).is_integer() and value > 0):
+            raise DatasetError(f"{where(file, key)}: must be a positive integer, got {value!r}; "
+                               f"write the image size in pixels as a JSON number")
     w, h = int(meta["w"]), int(meta["h"])
 
     def focal(axis: str, size: int) -> float | None:
@@ -334,6 +339,9 @@ def _matrix(value, file: Path, field: str) -> np.ndarray:
     if not np.isfinite(m).all():
         raise DatasetError(f"{where(file, field)}: contains NaN or inf; write a finite 4x4 "
                            f"matrix")
+    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
+        raise DatasetError(f"{where(file, field)}: last row is {m[3].tolist()}, expected "
+                           f"[0, 0, 0, 1]; write a rigid camera-to-world matrix")
     R = m[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         raise DatasetError(f"{where(file, field)}: the 3x3 block is not a rotation (not "
@@ -341,23 +349,123 @@ def _matrix(value, file: Path, field: str) -> np.ndarray:
     return m
 
 
-def _read_png(path: Path, file: Path, field: str) -> np.ndarray:
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return (text.splitlines() or [type(err).__name__])[0][:120]
+
+
+def _existing(path: Path, file: Path, field: str, written: str) -> Path:
+    if not path.is_file():
+        raise DatasetError(f"{where(file, field)}: '{written}' does not exist; fix the path or "
+                           f"remove the frame")
+    return path
+
+
+def _read_png(path: Path, file: Path, field: str, written: str) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
-    if not path.is_file():
-        raise DatasetError(f"{where(file, field)}: '{path}' does not exist; fix the path or "
-                           f"remove the frame")
+    _existing(path, file, field, written)
     try:
         with Image.open(path) as img:
             return np.array(img)
-    except (UnidentifiedImageError, OSError) as err:
-        raise DatasetError(f"{where(file, field)}: '{path}' is not a readable image ({err}); "
-                           f"rewrite it as PNG") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+        raise DatasetError(f"{where(file, field)}: '{written}' is not a readable image "
+                           f"({_first_line(err)}); rewrite it as PNG") from None
+
+
+#: Pillow modes of a frame image and what they are read as (grey is repeated into RGB).
+_IMAGE_MODES = {"RGB": "RGB", "RGBA": "RGBA", "L": "RGB", "1": "RGB", "LA": "RGBA",
+                "La": "RGBA", "P": None, "PA": "RGBA"}
+
+
+def _read_frame_image(path: Path, file: Path, field: str, written: str) -> np.ndarray:
+    """(H, W, 3 or 4) uint8: RGB or RGBA as written, grey as RGB, grey + alpha as RGBA, palette
+    images as RGB(A); 16-bit, float and other images are refused."""
+    from PIL import Image, UnidentifiedImageError
+
+    _existing(path, file, field, written)
+    try:
+        with Image.open(path) as img:
+            mode = img.mode
+            if mode not in _IMAGE_MODES:
+                raise DatasetError(
+                    f"{where(file, field)}: '{written}' is a {mode}-mode image "
+                    f"({len(img.getbands())} channel(s)), not 8-bit colour or grey; write "
+                    f"8-bit RGBA (or RGB)")
+            target = _IMAGE_MODES[mode] or ("RGBA" if "transparency" in img.info else "RGB")
+            return np.array(img if mode == target else img.convert(target))
+    except DatasetError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+        raise DatasetError(f"{where(file, field)}: '{written}' is not a readable image "
+                           f"({_first_line(err)}); rewrite it as PNG") from None
+
+
+def degenerate_triangles(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Indices of the zero-area triangles: those whose frame
+    (:func:`nerf_edu.avatar.deform.triangle_frames`, same test) has no inverse.
+
+    >>> v = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0]])
+    >>> degenerate_triangles(v, np.array([[0, 1, 2], [0, 1, 3], [2, 2, 1]])).tolist()
+    [1, 2]
+    """
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    e1, e2 = b - a, c - a
+    area2 = np.linalg.norm(np.cross(e1, e2), axis=-1)
+    scale = np.maximum(np.linalg.norm(e1, axis=-1), np.linalg.norm(e2, axis=-1)) ** 2
+    return np.flatnonzero(area2 <= np.finfo(np.float64).eps * 16 * scale)
+
+
+def _check_triangles(path: Path, vertices: np.ndarray, triangles: np.ndarray, fix: str) -> None:
+    bad = degenerate_triangles(vertices, triangles)
+    if len(bad):
+        k = int(bad[0])
+        raise DatasetError(f"{path}: f records: {len(bad)} zero-area (degenerate) triangle(s), "
+                           f"e.g. face {k + 1} (vertices {(triangles[k] + 1).tolist()}); {fix}")
 
 
 def _frame_number(entry: dict, fallback: int) -> int:
     stem = Path(str(entry.get("mesh_path", ""))).stem
     return int(stem) if stem.isdigit() else fallback
+
+
+#: What every INSTA frame must have, and the optional per-frame files.
+_FRAME_KEYS = ("file_path", "transform_matrix", "mesh_path", "exp_path")
+_PATH_KEYS = {"file_path": "image", "mesh_path": "mesh", "exp_path": "expression file",
+              "depth_path": "depth map", "seg_mask_path": "segmentation mask"}
+
+
+def _frame_paths(root: Path, entry: dict, file: Path, field: str,
+                 allow_outside: bool) -> dict[str, Path]:
+    """The frame's files, each refused when it is not a path inside ``root`` (unless
+    ``allow_outside``) — checked for every path the frame lists, read or not."""
+    from nerf_edu.data.transforms import inside, misspelt
+
+    for key in _FRAME_KEYS:
+        if key not in entry:
+            near = misspelt(entry, key, known=(*_FRAME_KEYS, *_PATH_KEYS))
+            fix = (f"rename '{near}' to '{key}'" if near else
+                   "add it (every INSTA frame has file_path, transform_matrix, mesh_path and "
+                   "exp_path)")
+            raise DatasetError(f"{where(file, f'{field}.{key}')}: missing; {fix}")
+    return {key: inside(root, entry[key], file, f"{field}.{key}", allow_outside, what,
+                        how="allow_outside=True (load_insta)")
+            for key, what in _PATH_KEYS.items() if key in entry}
+
+
+def _read_expression(path: Path, file: Path, field: str, written: str) -> np.ndarray:
+    import warnings
+
+    _existing(path, file, field, written)
+    try:
+        with warnings.catch_warnings():  # an empty file is reported below, not warned about
+            warnings.simplefilter("ignore")
+            e = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{where(file, field)}: cannot read '{written}' as numbers "
+                           f"({_first_line(err)}); write whitespace-separated "
+                           f"coefficients") from None
+    return e
 
 
 def load_insta(
@@ -367,20 +475,25 @@ def load_insta(
     n_expressions: int = N_EXPRESSIONS,
     load_depth: bool = True,
     load_seg: bool = True,
+    allow_outside: bool = False,
 ) -> InstaSplit:
     """Read split ``split`` of the INSTA folder ``root`` (see the module docstring).
 
-    Images must be ``h``×``w``; RGB images (no alpha) get alpha 1; each tracked mesh must have
-    the topology of ``canonical.obj``; each expression file at least ``n_expressions`` numbers
-    (the first ``n_expressions`` are used). ``depth_path`` and ``seg_mask_path`` are optional.
+    Images must be ``h``×``w``, 8-bit RGBA or RGB (alpha 1), grey or grey + alpha (read as RGB
+    / RGBA); each tracked mesh must have the topology of ``canonical.obj`` and no zero-area
+    triangle; every expression file of the split the same number of coefficients, at least
+    ``n_expressions`` (the first ``n_expressions`` are used), all finite. ``depth_path`` and
+    ``seg_mask_path`` are optional. Every path a frame lists must lead inside ``root`` (no
+    ``..``, absolute path or symbolic link out of it) unless ``allow_outside``.
     """
     root = Path(root)
     if split not in SPLITS:
         raise ValueError(f"load_insta: 'split' must be one of {SPLITS}, got {split!r}")
     file = root / f"transforms_{split}.json"
     if not file.is_file():
-        raise DatasetError(f"{file}: not found; an INSTA folder has transforms_train.json, "
-                           f"transforms_val.json, transforms_test.json and canonical.obj")
+        raise DatasetError(f"{file}: not found; point --data at an INSTA folder "
+                           f"(transforms_train.json, transforms_val.json, transforms_test.json "
+                           f"and canonical.obj, as `nerf-edu scene make head` writes)")
     try:
         meta = json.loads(file.read_text())
     except json.JSONDecodeError as err:
@@ -388,11 +501,15 @@ def load_insta(
                            f"syntax") from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{file}: top level must be an object with camera fields and "
-                           f"'frames'")
+                           f"'frames'; write one")
     intrinsics = _intrinsics(meta, file)
     frames = meta.get("frames")
     if not isinstance(frames, list) or not frames:
         raise DatasetError(f"{where(file, 'frames')}: missing or empty; list the frames")
+    for i, entry in enumerate(frames):
+        if not isinstance(entry, dict):
+            raise DatasetError(f"{where(file, f'frames[{i}]')}: must be an object, got "
+                               f"{entry!r:.40}; write one object per frame")
     depth_scale = meta.get("integer_depth_scale", DEPTH_SCALE_MM)
     depth_scale = _number(depth_scale, file, "integer_depth_scale")
     canonical_path = root / "canonical.obj"
@@ -400,23 +517,20 @@ def load_insta(
         raise DatasetError(f"{canonical_path}: not found; write the canonical (neutral) tracked "
                            f"mesh next to the transforms files")
     canonical, triangles = read_obj(canonical_path)
+    _check_triangles(canonical_path, canonical, triangles,
+                     "remove those faces from canonical.obj and from every tracked mesh")
+    paths = [_frame_paths(root, entry, file, f"frames[{i}]", allow_outside)
+             for i, entry in enumerate(frames)]
 
     order = sorted(range(len(frames)), key=lambda i: (_frame_number(frames[i], i), i))
     c2w, images, alpha, verts, exps, depths, segs, ids = [], [], [], [], [], [], [], []
+    first_exp = None  # (field, file, count) of the first expression file read
     for i in order:
-        entry = frames[i]
+        entry, path = frames[i], paths[i]
         field = f"frames[{i}]"
-        if not isinstance(entry, dict):
-            raise DatasetError(f"{where(file, field)}: must be an object")
-        for key in ("file_path", "transform_matrix", "mesh_path", "exp_path"):
-            if key not in entry:
-                raise DatasetError(f"{where(file, f'{field}.{key}')}: missing; every INSTA frame "
-                                   f"has file_path, transform_matrix, mesh_path and exp_path")
         c2w.append(_matrix(entry["transform_matrix"], file, f"{field}.transform_matrix"))
-        img = _read_png(root / entry["file_path"], file, f"{field}.file_path")
-        if img.ndim != 3 or img.shape[2] not in (3, 4) or img.dtype != np.uint8:
-            raise DatasetError(f"{where(file, f'{field}.file_path')}: '{entry['file_path']}' "
-                               f"has shape {img.shape} {img.dtype}; write 8-bit RGBA (or RGB)")
+        img = _read_frame_image(path["file_path"], file, f"{field}.file_path",
+                                entry["file_path"])
         if img.shape[:2] != (intrinsics.h, intrinsics.w):
             raise DatasetError(f"{where(file, f'{field}.file_path')}: '{entry['file_path']}' is "
                                f"{img.shape[1]}x{img.shape[0]} but w x h is {intrinsics.w}x"
@@ -424,38 +538,50 @@ def load_insta(
         rgba = img.astype(np.float32) / 255.0
         images.append(rgba[..., :3])
         alpha.append(rgba[..., 3] if img.shape[2] == 4 else np.ones(img.shape[:2], np.float32))
-        v, t = read_obj(root / entry["mesh_path"])
+        mesh = _existing(path["mesh_path"], file, f"{field}.mesh_path", entry["mesh_path"])
+        v, t = read_obj(mesh)
         if v.shape != canonical.shape or t.shape != triangles.shape or not np.array_equal(
                 t, triangles):
             raise DatasetError(f"{where(file, f'{field}.mesh_path')}: '{entry['mesh_path']}' has "
                                f"{len(v)} vertices / {len(t)} triangles, canonical.obj has "
-                               f"{len(canonical)} / {len(triangles)} (or other faces); tracked "
-                               f"meshes must share the canonical topology")
+                               f"{len(canonical)} / {len(triangles)} (or other faces): "
+                               f"tracked meshes must share the canonical topology; write it "
+                               f"with canonical.obj's vertices and faces")
+        _check_triangles(mesh, v, t, f"re-track this frame or remove it from {file.name} "
+                                     f"({field})")
         verts.append(v)
-        exp_path = root / entry["exp_path"]
-        try:
-            e = np.loadtxt(exp_path, dtype=np.float64, ndmin=1).reshape(-1)
-        except (OSError, ValueError) as err:
-            raise DatasetError(f"{where(file, f'{field}.exp_path')}: cannot read "
-                               f"'{entry['exp_path']}' as numbers ({err}); write whitespace-"
-                               f"separated coefficients") from None
-        if len(e) < n_expressions or not np.isfinite(e[:n_expressions]).all():
+        e = _read_expression(path["exp_path"], file, f"{field}.exp_path", entry["exp_path"])
+        bad = np.flatnonzero(~np.isfinite(e))
+        if len(bad):
+            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}': "
+                               f"coefficient {bad[0] + 1} is {e[bad[0]]}; write finite numbers")
+        if len(e) < n_expressions:
             raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
-                               f"{len(e)} finite coefficients, {n_expressions} are needed; write "
-                               f"at least {n_expressions} (INSTA uses the first 16)")
+                               f"{len(e)} finite coefficients, {n_expressions} are needed; "
+                               f"write at least {n_expressions} (INSTA uses the first "
+                               f"{n_expressions})")
+        if first_exp is None:
+            first_exp = (field, entry["exp_path"], len(e))
+        elif len(e) != first_exp[2]:
+            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
+                               f"{len(e)} coefficients but {first_exp[0]} ('{first_exp[1]}') "
+                               f"has {first_exp[2]}; write the same number for every frame")
         exps.append(e[:n_expressions])
         if load_depth and "depth_path" in entry:
-            d = _read_png(root / entry["depth_path"], file, f"{field}.depth_path")
+            d = _read_png(path["depth_path"], file, f"{field}.depth_path", entry["depth_path"])
             if d.shape != (intrinsics.h, intrinsics.w) or not np.issubdtype(d.dtype, np.integer):
                 raise DatasetError(f"{where(file, f'{field}.depth_path')}: "
                                    f"'{entry['depth_path']}' has shape {d.shape} {d.dtype}; "
                                    f"write a {intrinsics.w}x{intrinsics.h} uint16 PNG")
             depths.append(d.astype(np.float32) * depth_scale)
         if load_seg and "seg_mask_path" in entry:
-            s = _read_png(root / entry["seg_mask_path"], file, f"{field}.seg_mask_path")
+            s = _read_png(path["seg_mask_path"], file, f"{field}.seg_mask_path",
+                          entry["seg_mask_path"])
             if s.shape[:2] != (intrinsics.h, intrinsics.w):
-                raise DatasetError(f"{where(file, f'{field}.seg_mask_path')}: size "
-                                   f"{s.shape[:2]} differs from h, w; resize the mask")
+                raise DatasetError(f"{where(file, f'{field}.seg_mask_path')}: "
+                                   f"'{entry['seg_mask_path']}' is {s.shape[1]}x{s.shape[0]} "
+                                   f"but w x h is {intrinsics.w}x{intrinsics.h}; resize the "
+                                   f"mask")
             segs.append((s[..., 0] if s.ndim == 3 else s).astype(np.uint8))
         ids.append(_frame_number(entry, i))
     n = len(order)

@@ -61,6 +61,11 @@ NGP_OFFSET = (0.5, 0.5, 0.5)
 #: The box of NeRF's Blender scenes (objects fit in [-1.5, 1.5]^3; cameras at radius 4).
 BLENDER_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+#: Pillow modes read as colour: grey, grey + alpha, palette, RGB(A), CMYK / YCbCr (JPEG), and
+#: 16-bit grey (scaled by 1/65535). Others (32-bit float "F", ...) have no unambiguous reading.
+COLOUR_MODES = ("1", "L", "LA", "La", "P", "PA", "RGB", "RGBA", "RGBa", "RGBX", "CMYK",
+                "YCbCr", "I;16", "I;16B", "I;16L", "I")
+_MODE_NAMES = {"F": "32-bit float", "HSV": "hue-saturation-value", "LAB": "L*a*b*"}
 _CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
 
 
@@ -230,7 +235,8 @@ def _size(value, file, name: str) -> int:
     v = _number(value, file, name, positive=True)
     if v != int(v):
         raise DatasetError(
-            f"{where(file, name)}: image size must be a whole number of pixels, got {value}"
+            f"{where(file, name)}: image size must be a whole number of pixels, got {value}; "
+            "write the image's size in pixels"
         )
     return int(v)
 
@@ -262,17 +268,43 @@ def _matrix(value, file, name: str) -> np.ndarray:
     if orth > 1e-3 or det <= 0:
         raise DatasetError(
             f"{where(file, name)}: not a rigid transform (|R^T R - I| = {orth:.2g}, "
-            f"det R = {det:.3g}); the 3x3 block must be a rotation (orthonormal, det +1)"
+            f"det R = {det:.3g}); write a rotation (orthonormal, det +1) in the 3x3 block"
         )
     return m
 
 
+def misspelt(obj: dict, key: str, known=()) -> str | None:
+    """A key of ``obj`` that looks like a misspelling of ``key`` (None when there is none);
+    keys in ``known`` (other valid names) are not candidates.
+
+    >>> misspelt({"transform_matrx": 1, "file_path": 2}, "transform_matrix")
+    'transform_matrx'
+    >>> misspelt({"fl_X": 1, "fl_y": 2}, "fl_x", known=("fl_y",))
+    'fl_X'
+    """
+    import difflib
+
+    names = [k for k in obj if isinstance(k, str) and k != key and k not in known]
+    same = [k for k in names if k.lower() == key.lower()]
+    close = same or difflib.get_close_matches(key, names, n=1, cutoff=0.75)
+    return close[0] if close else None
+
+
+def missing_key(obj: dict, key: str, file, prefix: str = "") -> DatasetError:
+    """The error for ``key`` absent from ``obj``: names a likely misspelling when there is one."""
+    near = misspelt(obj, key)
+    if near is not None:
+        return DatasetError(f"{where(file, prefix + key)}: missing key, but '{prefix}{near}' is "
+                            f"present; rename '{near}' to '{key}'")
+    have = ", ".join(sorted(map(str, obj))) or "none"
+    return DatasetError(
+        f"{where(file, prefix + key)}: missing key (keys present: {have}); add '{key}'"
+    )
+
+
 def _require(obj: dict, key: str, file, prefix: str = "") -> object:
     if key not in obj:
-        have = ", ".join(sorted(obj)) or "none"
-        raise DatasetError(
-            f"{where(file, prefix + key)}: missing key (keys present: {have}); add '{key}'"
-        )
+        raise missing_key(obj, key, file, prefix)
     return obj[key]
 
 
@@ -293,11 +325,13 @@ def _read_json(path: Path) -> dict:
             "fix the file"
         ) from None
     if not isinstance(data, dict):
-        raise DatasetError(f"{path}: top level is a {type(data).__name__}, expected an object")
+        raise DatasetError(f"{path}: top level is a {type(data).__name__}, expected an object; "
+                           "write an object with the camera keys and 'frames'")
     frames = _require(data, "frames", path)
     if not isinstance(frames, list) or not frames:
         raise DatasetError(
-            f"{path}: frames: expected a non-empty list of frames, got {frames!r:.40}"
+            f"{path}: frames: expected a non-empty list of frames, got {frames!r:.40}; "
+            "write a list with one object per image"
         )
     return data
 
@@ -310,8 +344,9 @@ def _read_json(path: Path) -> dict:
 def read_image(path: Path, field_name: str = "file_path") -> np.ndarray:
     """An image file as float32 (H, W, C) in [0, 1] with C = 3 (RGB) or 4 (RGBA).
 
-    8- and 16-bit PNG/JPEG through Pillow; grey images become RGB. Unreadable or truncated
-    files raise :class:`DatasetError` naming the file.
+    8- and 16-bit PNG/JPEG through Pillow; grey images become RGB, grey + alpha RGBA,
+    palette images RGB or RGBA. Unreadable or truncated files, and images with no colour
+    reading (e.g. 32-bit float ones), raise :class:`DatasetError` naming the file.
     """
     from PIL import Image, UnidentifiedImageError
 
@@ -319,6 +354,12 @@ def read_image(path: Path, field_name: str = "file_path") -> np.ndarray:
         with Image.open(path) as img:
             img.load()
             mode = img.mode
+            if mode not in COLOUR_MODES:
+                raise DatasetError(
+                    f"{path}: image mode {mode} ({len(img.getbands())} channel(s), "
+                    f"{_MODE_NAMES.get(mode, 'not a colour image')}) has no RGB reading; "
+                    f"write it as an 8- or 16-bit RGB, RGBA or grey PNG ({field_name})"
+                )
             if mode in ("I;16", "I;16B", "I;16L", "I"):
                 arr = np.asarray(img, dtype=np.float32) / 65535.0
                 arr = np.repeat(arr[..., None], 3, axis=-1)
@@ -326,6 +367,8 @@ def read_image(path: Path, field_name: str = "file_path") -> np.ndarray:
             if mode not in ("RGB", "RGBA"):
                 img = img.convert("RGBA" if "A" in mode or "transparency" in img.info else "RGB")
             arr = np.asarray(img, dtype=np.float32) / 255.0
+    except DatasetError:
+        raise
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
         raise DatasetError(
             f"{path}: cannot read image ({type(err).__name__}: {str(err)[:80]}); "
@@ -347,24 +390,40 @@ def _resize(arr: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.stack(chans, axis=-1).astype(np.float32)
 
 
-def _resolve_image(root: Path, file_path: str, form: str, file, name: str, allow_outside: bool):
-    """The image path of a frame (or None when absent); refuses paths outside ``root``."""
+def inside(root: Path, file_path, file, name: str, allow_outside: bool,
+           what: str = "image", how: str = "allow_outside=True (--allow-outside-paths)") -> Path:
+    """``root / file_path``, refused (one line naming ``file`` and field ``name``) when
+    ``file_path`` is not a non-empty string or, unless ``allow_outside``, when it leads outside
+    ``root`` — through ``..``, an absolute path or a symbolic link (see :func:`check_inside`)."""
     if not isinstance(file_path, str) or not file_path:
         raise DatasetError(
-            f"{where(file, name)}: expected a relative path string, got {file_path!r}"
+            f"{where(file, name)}: expected a relative path string, got {file_path!r}; write "
+            f"the {what}'s path relative to the dataset folder"
         )
-    path = (root / file_path).resolve()
-    if not allow_outside and not path.is_relative_to(root.resolve()):
+    path = root / file_path
+    check_inside(root, path, file_path, file, name, allow_outside, what, how)
+    return path
+
+
+def check_inside(root: Path, path: Path, file_path: str, file, name: str, allow_outside: bool,
+                 what: str = "image",
+                 how: str = "allow_outside=True (--allow-outside-paths)") -> None:
+    """Refuse ``path`` (written ``file_path`` in field ``name`` of ``file``) when, resolved
+    (``..`` and symbolic links followed), it is not inside ``root``, unless ``allow_outside``."""
+    if not allow_outside and not path.resolve().is_relative_to(root.resolve()):
         raise DatasetError(
             f"{where(file, name)}: '{file_path}' points outside the dataset folder {root}; "
-            "move the image inside it, or pass allow_outside=True (--allow-outside-paths)"
+            f"move the {what} inside it, or pass {how}"
         )
-    if path.is_file():
-        return path
-    for suffix in _IMAGE_SUFFIXES:  # Blender form: file_path has no extension
-        candidate = path.with_name(path.name + suffix)
-        if candidate.is_file():
-            return candidate
+
+
+def _resolve_image(root: Path, file_path: str, form: str, file, name: str, allow_outside: bool):
+    """The image path of a frame (or None when absent); refuses paths outside ``root``."""
+    path = inside(root, file_path, file, name, allow_outside)
+    for candidate in [path] + [path.with_name(path.name + s) for s in _IMAGE_SUFFIXES]:
+        if candidate.is_file():  # Blender form: file_path has no extension
+            check_inside(root, candidate, file_path, file, name, allow_outside)  # a link?
+            return candidate.resolve()
     return None
 
 
@@ -530,6 +589,12 @@ def _form(data: dict, path: Path) -> str:
         return "ngp"
     if "camera_angle_x" in data:
         return "blender"
+    known = (*_CAMERA_KEYS, "camera_angle_y", "aabb_scale", "scale", "offset", "frames")
+    for key in ("camera_angle_x", "fl_x"):
+        near = misspelt(data, key, known)
+        if near is not None:
+            raise DatasetError(f"{where(path, key)}: missing key, but '{near}' is present; "
+                               f"rename '{near}' to '{key}'")
     raise DatasetError(
         f"{path}: no camera intrinsics (neither 'camera_angle_x' nor 'fl_x'); add "
         "'camera_angle_x' (Blender form) or 'fl_x', 'fl_y', 'cx', 'cy', 'w', 'h' (instant-ngp form)"
@@ -549,7 +614,8 @@ def _aabb(data: dict, form: str, path: Path) -> np.ndarray:
     scale = _number(data.get("scale", NGP_SCALE), path, "scale", positive=True)
     offset = data.get("offset", list(NGP_OFFSET))
     if not isinstance(offset, list) or len(offset) != 3:
-        raise DatasetError(f"{path}: offset: expected a list of 3 numbers, got {offset!r:.40}")
+        raise DatasetError(f"{path}: offset: expected a list of 3 numbers, got {offset!r:.40}; "
+                           "write [x, y, z]")
     offset = np.array([_number(o, path, "offset") for o in offset])
     # ngp's cube [0.5 - a/2, 0.5 + a/2]^3 mapped back to file coordinates: (q - offset) / scale
     lo = (0.5 - aabb_scale / 2 - offset) / scale
@@ -597,51 +663,62 @@ def load_transforms(
         raise ValueError(f"downscale: must be a number >= 1, got {downscale!r}")
     bg = _background(background)
 
-    parsed, forms, missing, first = {}, set(), [], None
+    parsed, forms, missing, first = {}, {}, [], None
     for split, path in files.items():
         data = _read_json(path)
         first = first or (data, path)
         form = _form(data, path)
-        forms.add(form)
+        forms.setdefault(form, path)
         frames, lost = _parse_frames(path, data, root, form, allow_outside)
         missing += [f"{path.name}:{m}" if split else m for m in lost]
-        parsed[split] = (path, form, frames)
+        parsed[split] = (path, form, frames, lost)
     if len(forms) > 1:
-        raise DatasetError(f"{root}: split files mix the Blender and instant-ngp forms; use one")
-    form = forms.pop()
+        (form_a, path_a), (form_b, path_b) = forms.items()
+        raise DatasetError(
+            f"{path_b}: instant-ngp form (fl_x) but {path_a.name} is in the Blender form "
+            "(camera_angle_x); use one form in all split files"
+            if form_b == "ngp" else
+            f"{path_b}: Blender form (camera_angle_x) but {path_a.name} is in the instant-ngp "
+            "form (fl_x); use one form in all split files"
+        )
+    form = next(iter(forms))
 
-    if missing:
-        listing = ", ".join(missing)
-        message = (
-            f"{root}: {len(missing)} frame(s) listed have no image file: {listing}"
+    if missing and strict:
+        raise DatasetError(
+            f"{root}: {len(missing)} frame(s) listed have no image file: {', '.join(missing)}; "
+            "add the images, or remove those frames (or drop --strict to skip them)"
         )
-        if strict:
-            raise DatasetError(message + "; add the images or remove those frames (strict mode)")
-        warnings.warn(
-            message + "; skipping them (use strict=True / --strict to make this an error)",
-            DatasetWarning,
-            stacklevel=2,
-        )
+
+    def absent(lost: list[str]) -> str:
+        return f" ({len(lost)} listed without image file: {', '.join(lost)})" if lost else ""
 
     if None in parsed:
-        path, form, frames = parsed[None]
+        path, form, frames, lost = parsed[None]
         if len(frames) < 3:
             raise DatasetError(
-                f"{path}: frames: only {len(frames)} frame(s) with images; need at least 3 "
-                "to hold out validation and test views"
+                f"{path}: frames: only {len(frames)} frame(s) with images{absent(lost)}; need "
+                "at least 3 to hold out validation and test views: add images"
             )
         groups = holdout_split(len(frames), holdout_every)
         chosen = {s: (path, [frames[i] for i in idx]) for s, idx in groups.items()}
     else:
-        chosen = {s: (path, frames) for s, (path, _, frames) in parsed.items()}
-        for path, frames in chosen.values():
+        chosen = {s: (path, frames) for s, (path, _, frames, _) in parsed.items()}
+        for path, _, frames, lost in parsed.values():
             if not frames:
-                raise DatasetError(f"{path}: frames: no frame has an image; add the images")
+                raise DatasetError(f"{path}: frames: no frame has an image{absent(lost)}; add "
+                                   "the images")
 
     splits = {
         s: _load_images(s, frames, form, path, downscale, bg)
         for s, (path, frames) in chosen.items()
     }
+    if missing:  # warned only once the rest loaded: a failing load prints its error alone
+        warnings.warn(
+            f"{root}: {len(missing)} frame(s) listed have no image file: {', '.join(missing)}; "
+            "skipping them (use strict=True / --strict to make this an error)",
+            DatasetWarning,
+            stacklevel=2,
+        )
     return Dataset(
         root=root,
         form=form,

@@ -20,10 +20,37 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["GRID_FIELDS", "MODELS", "JsonConfig", "TrainConfig", "merge_field_config"]
+__all__ = ["GRID_FIELDS", "MAX_SCENE_SIZE", "MODELS", "JsonConfig", "TrainConfig", "check_device",
+           "merge_field_config"]
 
 #: Models the trainer can build (their specs: nerf_edu.train.models.REGISTRY).
 MODELS = ("nerf", "ngp", "voxel")
+#: The largest built-in scene, in pixels per side (rendered procedurally on the CPU: 4096² px
+#: per view is already minutes; beyond it a typo such as 10000 would only exhaust memory).
+MAX_SCENE_SIZE = 4096
+
+
+def check_device(device: object) -> None:
+    """Raise ValueError unless ``device`` is ``auto``, ``cpu``, ``cuda`` or ``cuda:N``.
+
+    >>> check_device("cuda:1")
+    >>> check_device("tpu")
+    Traceback (most recent call last):
+    ...
+    ValueError: device: expected auto, cpu, cuda or cuda:N, got 'tpu'; use one of those
+    """
+    import re
+
+    if not (isinstance(device, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?", device)):
+        raise ValueError(f"device: expected auto, cpu, cuda or cuda:N, got {device!r}; use one "
+                         "of those")
+
+
+def check_scene_size(name: str, value: object) -> None:
+    """Raise ValueError unless ``value`` is a whole number of pixels in 1..MAX_SCENE_SIZE."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_SCENE_SIZE:
+        raise ValueError(f"{name}: must be a whole number of pixels in 1..{MAX_SCENE_SIZE}, got "
+                         f"{value!r}; use e.g. 64")
 
 #: The grid models' fields at CPU size: instant-ngp's network (SH degree 4, density MLP 64×1,
 #: colour MLP 64×2; nerf_edu.fields.ngp.DEFAULT_NGP_CONFIG) on a smaller encoding than its
@@ -166,52 +193,65 @@ class TrainConfig(JsonConfig):
 
     def validate(self) -> None:
         """Raise one ValueError naming the option and the fix for an unusable value."""
-        positive_ints = ("scene_size", "width", "depth", "n_coarse", "steps", "batch_rays",
+        positive_ints = ("width", "depth", "n_coarse", "steps", "batch_rays",
                          "eval_every", "eval_views", "checkpoint_every", "keep_checkpoints",
                          "chunk_rays", "grid_resolution", "grid_every")
-        for name in positive_ints:
+        for name in positive_ints:  # a huge count is valid (steps=10**9: train until stopped)
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+                raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
+                                 "integer >= 1")
+        check_scene_size("scene_size", self.scene_size)
         for name in ("n_fine", "n_frequencies", "seed", "sh_degree"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
+                raise ValueError(f"{name}: must be an integer >= 0, got {value!r}; use 0 or "
+                                 "more")
         for name in ("lr", "lr_final", "near_min"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                 math.isfinite(value) and value > 0
             ):
-                raise ValueError(f"{name}: must be a positive number, got {value!r}")
+                raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
+                                 "finite number > 0")
         if self.step_size is not None and (
             isinstance(self.step_size, bool) or not isinstance(self.step_size, (int, float))
             or not (math.isfinite(self.step_size) and self.step_size > 0)
         ):
             raise ValueError(f"step_size: must be a positive number (or None for the box "
-                             f"diagonal / 256), got {self.step_size!r}")
+                             f"diagonal / 256), got {self.step_size!r}; use a finite number > 0")
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not (
             0 <= self.epsilon < 1
         ):
-            raise ValueError(f"epsilon: must be in [0, 1) (0 = no early termination; "
-                             f"instant-ngp uses 1e-4), got {self.epsilon!r}")
+            raise ValueError(f"epsilon: must be in [0, 1) (0 = no early termination), got "
+                             f"{self.epsilon!r}; use e.g. 1e-4 (instant-ngp's)")
         if self.random_background is not None and not isinstance(self.random_background, bool):
             raise ValueError(f"random_background: must be true, false or null, got "
-                             f"{self.random_background!r}")
+                             f"{self.random_background!r}; use one of those")
         if not isinstance(self.occupancy, bool):
-            raise ValueError(f"occupancy: must be true or false, got {self.occupancy!r}")
+            raise ValueError(f"occupancy: must be true or false, got {self.occupancy!r}; use "
+                             "one of those")
         if self.field is not None and not isinstance(self.field, dict):
             raise ValueError(f"field: must be a JSON object (dict) of the field's config, got "
-                             f"{type(self.field).__name__}")
+                             f"{type(self.field).__name__}; pass an object such as "
+                             "'{\"encoding\": {\"n_levels\": 8}}'")
         if self.model in GRID_FIELDS and not isinstance(self.field.get("encoding"), dict):
-            raise ValueError(f"field: the {self.model} field needs an 'encoding' object, e.g. "
-                             f"{GRID_FIELDS[self.model]['encoding']}")
-        if not (isinstance(self.downscale, (int, float)) and self.downscale >= 1):
-            raise ValueError(f"downscale: must be a number >= 1, got {self.downscale!r}")
+            raise ValueError(f"field: the {self.model} field needs an 'encoding' object; write "
+                             f"one, e.g. {GRID_FIELDS[self.model]['encoding']}")
+        if isinstance(self.downscale, bool) or not (
+            isinstance(self.downscale, (int, float)) and self.downscale >= 1
+            and math.isfinite(self.downscale)
+        ):
+            raise ValueError(f"downscale: must be a number >= 1, got {self.downscale!r}; use "
+                             "1 (full size), 2, 4, ...")
         from nerf_edu.data.scenes import SCENES
+        from nerf_edu.data.transforms import _background
+
+        _background(self.background)  # 'white', 'black' or (r, g, b): a ValueError says which
 
         if self.data is None and self.scene not in SCENES:
             raise ValueError(
-                f"scene: unknown name '{self.scene}'; available: {', '.join(sorted(SCENES))} "
+                f"scene: unknown name '{self.scene}'; use one of {', '.join(sorted(SCENES))} "
                 "(or pass --data DIR)"
             )
         if self.model not in MODELS:
@@ -219,12 +259,32 @@ class TrainConfig(JsonConfig):
                 f"model: '{self.model}' is not available in this trainer; use one of "
                 f"{', '.join(MODELS)}"
             )
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"device: expected auto, cpu or cuda, got {self.device!r}")
+        check_device(self.device)
         if self.n_fine and self.n_coarse < 3:
-            raise ValueError("n_coarse: hierarchical sampling needs n_coarse >= 3 (or n_fine 0)")
+            raise ValueError("n_coarse: hierarchical sampling needs n_coarse >= 3; raise it, or "
+                             "set n_fine to 0")
         if not 0 <= self.sh_degree <= 4:
-            raise ValueError(f"sh_degree: must be in 0..4, got {self.sh_degree}")
+            raise ValueError(f"sh_degree: must be in 0..4, got {self.sh_degree}; use one of those")
+        if self.field is not None:
+            self._check_field()
+
+    def _check_field(self) -> None:
+        """Build the model on PyTorch's meta device (shapes only, no memory, no data), so that
+        a field config the field rejects is reported as this option before anything is loaded.
+        The fields raise ValueError naming the entry; a computation the meta device cannot do
+        ends the check (the real build checks the rest)."""
+        import torch
+
+        from nerf_edu.train.models import model_spec
+
+        box = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+        try:
+            with torch.device("meta"):
+                model_spec(self.model).build(self, box, 1.0)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"field: {err}; correct the field config") from None
+        except (RuntimeError, NotImplementedError):
+            pass
 
     # -- the model this config describes -------------------------------------------------
     def field_config(self, aabb: Any = None) -> dict:
