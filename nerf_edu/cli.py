@@ -123,12 +123,16 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
     options = {k: getattr(args, k) for k in _AVATAR_OPTIONS if getattr(args, k) is not None}
     if args.data is not None:
         options["data"] = args.data
+    if args.allow_outside_paths:
+        options["allow_outside_paths"] = True
     try:
         main_job(options, out=args.out, resume=args.resume)
     except (*_user_errors(), AvatarError) as err:
         raise UserError(str(err)) from None
     except ValueError as err:  # an option with an unusable value (AvatarConfig validation)
-        raise UserError(f"--{str(err).replace('_', '-')}") from None
+        name, _, rest = str(err).partition(":")
+        flag = f"--{name.replace('_', '-')}" if name in options else name
+        raise UserError(f"{flag}:{rest}") from None
     return 0
 
 
@@ -337,8 +341,8 @@ def _real(text: str) -> float:
 
 #: `nerf-edu train` flags that only the NeRF trainer (nerf / ngp / voxel) reads, and options
 #: that only the avatar trainer reads: given to the other trainer they would be ignored.
-_NERF_ONLY_FLAGS = {"strict": "--strict", "allow_outside_paths": "--allow-outside-paths",
-                    "no_occupancy": "--no-occupancy", "random_background": "--random-background"}
+_NERF_ONLY_FLAGS = {"strict": "--strict", "no_occupancy": "--no-occupancy",
+                    "random_background": "--random-background"}
 _AVATAR_ONLY = ("expression", "n_samples", "scene_frames")
 
 

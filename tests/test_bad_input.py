@@ -1286,6 +1286,14 @@ def test_outside_paths_allowed_when_asked(tmp_path, sources):
     want = load_insta(sources["insta"], "train", load_depth=False, load_seg=False)
     got = load_insta(root, "train", load_depth=False, load_seg=False, allow_outside=True)
     np.testing.assert_array_equal(got.vertices, want.vertices)
+    # the avatar trainer passes the flag through (`nerf-edu train --data DIR --allow-outside-…`)
+    from nerf_edu.avatar.train import AvatarConfig, load_avatar_data
+    from nerf_edu.data import DatasetError
+
+    got = load_avatar_data(AvatarConfig(data=str(root), allow_outside_paths=True), False)
+    np.testing.assert_array_equal(got["train"].vertices, want.vertices)
+    with pytest.raises(DatasetError, match="mesh_path.*outside"):
+        load_avatar_data(AvatarConfig(data=str(root)), False)
 
 
 def test_huge_step_count_is_valid():

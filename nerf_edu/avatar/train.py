@@ -110,6 +110,7 @@ class AvatarConfig(JsonConfig):
     cores: the built-in head at 64 px, 40 frames, of which the last 8 are the test split)."""
 
     data: str | None = None
+    allow_outside_paths: bool = False
     scene_size: int = 64
     scene_frames: int = 40
     scene_test: int = 8
@@ -228,12 +229,17 @@ def _one_frame(split: InstaSplit, f: int, canon, n_samples: int, threshold: floa
 def _cache_file(split: InstaSplit, frames: list[int], n_samples: int, threshold: float) -> Path:
     from nerf_edu.data.scenes import scene_cache_dir
 
-    stamp = [(str(Path(split.root).resolve())), split.split, frames, n_samples, threshold, 3]
-    for name in (f"transforms_{split.split}.json", "canonical.obj"):
-        p = Path(split.root) / name
-        stamp.append(p.stat().st_mtime_ns if p.exists() else 0)
-    key = hashlib.sha1(json.dumps(stamp).encode()).hexdigest()[:16]
-    return scene_cache_dir() / "avatar-samples" / f"{key}.pt"
+    # keyed by what the samples are computed from (not by file names or times): cameras,
+    # tracked meshes, images and expressions of these frames, topology, canonical mesh
+    h = hashlib.blake2b(digest_size=12)
+    h.update(json.dumps([split.split, n_samples, threshold, repr(split.intrinsics), 4]).encode())
+    for arr in (split.c2w[frames], split.vertices[frames], split.images[frames],
+                split.alpha[frames], split.expressions[frames], split.triangles,
+                split.canonical):
+        arr = np.ascontiguousarray(arr)
+        h.update(f"{arr.dtype}{arr.shape}".encode())
+        h.update(memoryview(arr).cast("B"))
+    return scene_cache_dir() / "avatar-samples" / f"{h.hexdigest()}.pt"
 
 
 def prepare_split(split: InstaSplit, *, n_samples: int = 32,
@@ -312,9 +318,10 @@ def load_avatar_data(config: AvatarConfig, show_progress: bool = True) -> dict:
                                  n_val=min(2, config.scene_test))
     else:
         root = Path(config.data)
-    return {"root": Path(root), "train": load_insta(root, "train", load_seg=False,
-                                                     load_depth=False),
-            "test": load_insta(root, "test", load_seg=False, load_depth=False)}
+    return {"root": Path(root), **{split: load_insta(root, split, load_seg=False,
+                                                      load_depth=False,
+                                                      allow_outside=config.allow_outside_paths)
+                                   for split in ("train", "test")}}
 
 
 def build_field(config: AvatarConfig, train: InstaSplit) -> AvatarField:
@@ -676,10 +683,19 @@ def summary(result: AvatarResult) -> dict[str, Any]:
 
 
 def is_insta_folder(path: str | Path) -> bool:
-    """True when ``path`` looks like an INSTA folder (``transforms_train.json`` and
-    ``canonical.obj``): what `nerf-edu train --data DIR` uses to pick the avatar trainer."""
+    """True when ``path`` looks like an INSTA folder (``transforms_train.json`` beside
+    ``canonical.obj``, or frames with a ``mesh_path``): what `nerf-edu train --data DIR` uses to
+    pick the avatar trainer."""
     p = Path(path)
-    return (p / "transforms_train.json").is_file() and (p / "canonical.obj").is_file()
+    if not (p / "transforms_train.json").is_file():
+        return False
+    if (p / "canonical.obj").is_file():
+        return True
+    try:  # canonical.obj missing: the frames still say INSTA (load_insta then names the file)
+        frames = json.loads((p / "transforms_train.json").read_text()).get("frames")
+        return isinstance(frames, list) and bool(frames) and "mesh_path" in frames[0]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return False
 
 
 def main_job(options: dict | None = None, *, out: str | Path | None = None,
