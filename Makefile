@@ -36,7 +36,10 @@ test: setup
 lint: setup
 	$(BIN)/ruff check nerf_edu tests
 
-# Executes every chapter (timed, fails on any error) and builds the HTML book offline.
+# Executes every chapter (timed; fails on an error, a cell that did not run, a figure without
+# labelled axes, units or caption, an exercise check that passes a wrong answer: see
+# .ci/execute_notebooks.py) and builds the HTML book offline; any Sphinx warning (a broken
+# reference or citation) fails the build.
 book: setup
 	$(BIN)/python .ci/execute_notebooks.py $(if $(FAST),--fast) --out book/chapters
 	$(BIN)/jupyter-book build book --warningiserror --keep-going

@@ -36,6 +36,8 @@ sphinx:
     - sphinx-mathjax-offline
   config:
     bibtex_reference_style: author_year
+    # Numbered entries sorted by author and year (the default 'alpha' labels garble names).
+    bibtex_default_style: plain
     # Everything is local: no fonts, scripts or themes are fetched at build or read time.
     html_theme_options:
       navigation_with_keys: false

@@ -371,7 +371,7 @@ def work_precision_plot(
     ncols = min(3, len(facets))
     nrows = math.ceil(len(facets) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.0 * nrows), squeeze=False)
-    labels = {"seconds": "wall-clock time [s]", "error": "error vs reference"}
+    labels = {"seconds": "wall-clock time [s]", "error": "error vs reference [dimensionless]"}
     for ax, facet_value in zip(axes.flat, facets, strict=False):
         subset = [r for r in records if facet is None or r.get(facet) == facet_value]
         for name in dict.fromkeys(r.get(group) for r in subset):

@@ -82,6 +82,7 @@ __all__ = [
     "build_field",
     "evaluate_avatar",
     "evaluate_avatar_run",
+    "frame_target",
     "is_avatar_run",
     "is_insta_folder",
     "load_avatar_data",
@@ -89,6 +90,8 @@ __all__ = [
     "main_job",
     "prepare_split",
     "render_avatar_run",
+    "render_frame",
+    "side_by_side",
     "train_avatar",
 ]
 
@@ -383,7 +386,8 @@ def render_frame(field: AvatarField, data: PreparedSplit, j: int, static: bool,
     return image.reshape(h, w, 3).clamp(0, 1), opacity.reshape(h, w)
 
 
-def _target(data: PreparedSplit, j: int, background: float = 1.0) -> torch.Tensor:
+def frame_target(data: PreparedSplit, j: int, background: float = 1.0) -> torch.Tensor:
+    """Frame ``j``'s ground-truth image (H, W, 3) composited over a grey level ``background``."""
     a = data.alpha[j][..., None]
     return data.images[j] * a + background * (1 - a)
 
@@ -399,7 +403,7 @@ def evaluate_avatar(field: AvatarField, data: PreparedSplit, static: bool,
     with Stopwatch() as sw:
         for j in range(n):
             image, _ = render_frame(field, data, j, static)
-            target = _target(data, j).to(image.device)
+            target = frame_target(data, j).to(image.device)
             ps.append(psnr(image, target))
             ss.append(ssim(image, target))
             images.append(image.cpu())
@@ -450,7 +454,7 @@ def _to_uint8(image: torch.Tensor) -> np.ndarray:
     return (image.detach().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
-def _side_by_side(truth: torch.Tensor, pred: torch.Tensor, gain: float = 4.0) -> torch.Tensor:
+def side_by_side(truth: torch.Tensor, pred: torch.Tensor, gain: float = 4.0) -> torch.Tensor:
     """ground truth | prediction | error (|difference| × gain, grey) side by side."""
     err = ((pred - truth).abs().mean(-1, keepdim=True) * gain).clamp(0, 1).expand_as(pred)
     return torch.cat([truth, pred, err], dim=1)
@@ -568,7 +572,7 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
                         f"dB  SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
                 if run_dir is not None:
                     write_png(run_dir / "renders" / f"step_{step:07d}.png",
-                              _side_by_side(_target(test_data, 0).cpu(), ev["images"][0]))
+                              side_by_side(frame_target(test_data, 0).cpu(), ev["images"][0]))
             if run_dir is not None and (step % config.checkpoint_every == 0
                                         or step == config.steps):
                 save_checkpoint(checkpoints, step, snapshot({"field": field}, optimizer,
@@ -640,7 +644,7 @@ def render_avatar_run(run_dir: str | Path, *, reenact: str | Path | None = None,
     frames, paths = [], []
     for j in range(data.n_frames):
         image, _ = render_frame(field, data, j, config.model == "static")
-        panel = _side_by_side(_target(data, j).to(image.device), image)
+        panel = side_by_side(frame_target(data, j).to(image.device), image)
         path = folder / f"{name}_{j:03d}.png"
         write_png(path, panel)
         paths.append(path)

@@ -170,7 +170,7 @@ def plot_training(report: Report, path=None, title: str | None = None):
         axes[0].plot([r["seconds"] for r in rs], [r["psnr"] for r in rs], "o-", label=label)
         axes[1].plot([r["seconds"] for r in rs], [r["ssim"] for r in rs], "o-", label=label)
     axes[0].set_ylabel("test-frame PSNR [dB]")
-    axes[1].set_ylabel("test-frame SSIM [1]")
+    axes[1].set_ylabel("test-frame SSIM [dimensionless]")
     for ax in axes:
         ax.set_xlabel("CPU training time [s]")
         ax.grid(True, alpha=0.3)
@@ -206,6 +206,7 @@ def plot(report: Report, path):
     ax.set_xticklabels([f"{me}\n({next(r['triangles'] for r in recs if r['mesh'] == me)} tri)"
                         for me in meshes])
     ax.set_yscale("log")
+    ax.set_xlabel("mesh (triangle count)")
     ax.set_ylabel("nearest-triangle queries per second [1/s]")
     ax.set_title("Nearest triangle: exact kd-tree query vs brute force vs trimesh")
     ax.legend(fontsize=8)

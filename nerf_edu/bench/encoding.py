@@ -340,7 +340,7 @@ def plot(report: Report, path: str | Path | None = None):
                     xs, ys = zip(*sorted(pts), strict=True)
                     label = "no encoding" if method == "none" else f"paper, L={L}"
                     ax.plot(xs, ys, color=color, lw=1.3, label=label)
-            ax.set_xlabel("training steps" if x == "steps" else "training time [s]")
+            ax.set_xlabel("training steps [count]" if x == "steps" else "training time [s]")
             ax.set_ylabel(("training-set" if y == "psnr_train" else "held-out") + " PSNR [dB]")
             ax.set_title(f"{name}: {title}", fontsize=10)
             ax.grid(alpha=0.3)
@@ -358,7 +358,7 @@ def plot(report: Report, path: str | Path | None = None):
             color = f"C{i}"
             ax.plot(ls, held, marker="o", color=color, label=_LABELS.get(method, method))
             ax.plot(ls, trained, ls=":", color=color, lw=1)
-        ax.set_xlabel("number of frequencies L")
+        ax.set_xlabel("number of frequencies L [count]")
         ax.set_ylabel("final PSNR [dB] (dotted: training set)")
         ax.set_title(f"{name}: final PSNR vs L", fontsize=10)
         ax.grid(alpha=0.3)
@@ -393,8 +393,8 @@ def plot_fits(
             label = "no encoding" if method == "none" else f"{method}, L={L}"
             ax.set_title(f"{label}\n{-10 * np.log10(err):.1f} dB held out", fontsize=9)
         for ax in axes:
-            ax.set_xlabel("x")
-            ax.set_ylabel("y")
+            ax.set_xlabel("x [dimensionless]")
+            ax.set_ylabel("y [dimensionless]")
     else:
         fig, axes = plt.subplots(1, 2, figsize=(12, 3.6))
         x = signal.coords[:, 0].numpy()
@@ -404,8 +404,8 @@ def plot_fits(
             for method, L in keys:
                 label = "no encoding" if method == "none" else f"{method}, L={L}"
                 ax.plot(x[sel], predictions[("1d", method, L)][sel, 0], lw=1, label=label)
-            ax.set_xlabel("x")
-            ax.set_ylabel("f(x)")
+            ax.set_xlabel("x [dimensionless]")
+            ax.set_ylabel("f(x) [dimensionless]")
             ax.set_title(f"1D fits on [{window[0]}, {window[1]}]")
             ax.legend(fontsize=7)
     fig.suptitle("Final fits (trained on every other grid point)")

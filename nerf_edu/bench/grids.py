@@ -271,17 +271,18 @@ def fit_field(
     return history
 
 
-def time_to_reach(history: list[dict], target_psnr: float) -> float:
-    """Seconds of training until the first evaluation at or above ``target_psnr``, linearly
-    interpolated between evaluations (``inf`` if never reached)."""
+def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds") -> float:
+    """Seconds (or another cumulative ``key``, e.g. ``steps``) of training until the first
+    evaluation at or above ``target_psnr``, linearly interpolated between evaluations
+    (``inf`` if never reached)."""
     prev_s, prev_p = 0.0, -math.inf
     for r in history:
         if r["psnr"] >= target_psnr:
             if not math.isfinite(prev_p):
-                return r["seconds"]
+                return float(r[key])
             frac = (target_psnr - prev_p) / max(r["psnr"] - prev_p, 1e-12)
-            return prev_s + frac * (r["seconds"] - prev_s)
-        prev_s, prev_p = r["seconds"], r["psnr"]
+            return prev_s + frac * (r[key] - prev_s)
+        prev_s, prev_p = float(r[key]), r["psnr"]
     return math.inf
 
 
@@ -301,6 +302,7 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None
     for name in dict.fromkeys(r["method"] for r in out):
         hist = [r for r in out if r["method"] == name]
         hist[-1]["time_to_frequency_psnr"] = time_to_reach(hist, target)
+        hist[-1]["steps_to_frequency_psnr"] = time_to_reach(hist, target, key="steps")
     return out
 
 
@@ -432,6 +434,7 @@ def plot(report: Report, path=None):
     axes[0].set_yticks(range(len(speed)), names, fontsize=7)
     axes[0].set_xscale("log")
     axes[0].set_xlabel("samples per second [1/s] (blue fwd, orange fwd+bwd)")
+    axes[0].set_ylabel("encoding")
     axes[0].set_title("encoding throughput (CPU)")
     coll = report.where(kind="collisions")
     for log2 in sorted({r["log2_hashmap_size"] for r in coll}):
@@ -442,8 +445,8 @@ def plot(report: Report, path=None):
         axes[1].plot([r["level"] for r in rows],
                      [r["expected"] / r["vertices"] for r in rows], "--", color=line.get_color(),
                      lw=0.8)
-    axes[1].set_xlabel("level l (resolution grows ×1.38 per level)")
-    axes[1].set_ylabel("colliding vertices / touched vertices")
+    axes[1].set_xlabel("level l [index] (resolution grows ×1.38 per level)")
+    axes[1].set_ylabel("colliding vertices / touched vertices [dimensionless]")
     axes[1].set_title("hash collisions (dashed: uniform-hash expectation)")
     axes[1].legend(fontsize=7)
     mem = report.where(kind="memory")
@@ -471,6 +474,8 @@ def plot(report: Report, path=None):
         axes[4].text(0.5, 0.5, "../shared/data/fox absent", ha="center",
                      transform=axes[4].transAxes)
         axes[4].set_title("fox capture")
+        axes[4].set_xlabel("training time [s]")
+        axes[4].set_ylabel("held-out PSNR [dB]")
     from matplotlib.ticker import NullFormatter
 
     for ax in axes:
@@ -492,7 +497,7 @@ def plot_fits(records: list[dict], ax=None, x: str = "seconds", title: str | Non
         rows = [r for r in records if r["method"] == name]
         ax.plot([r[x] for r in rows], [r["psnr"] for r in rows], "o-", ms=3,
                 label=f"{name} ({rows[-1]['params'] / 1e3:.0f}k params)")
-    ax.set_xlabel({"seconds": "training time [s]", "steps": "training steps"}.get(x, x))
+    ax.set_xlabel({"seconds": "training time [s]", "steps": "training steps [count]"}.get(x, x))
     ax.set_ylabel("held-out PSNR [dB]")
     ax.set_title(title or f"PSNR against {x}")
     ax.grid(True, alpha=0.3)

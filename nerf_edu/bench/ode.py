@@ -95,5 +95,6 @@ def plot(report: Report, path=None):
     return work_precision_plot(
         records, path, x="seconds", y="error", group="method", facet="problem", order="rtol",
         title="Chapter 1: relative error vs wall-clock time (missing points: gave up)",
-        xlabel="wall-clock time per solve [s]", ylabel="relative error vs mpmath reference",
+        xlabel="wall-clock time per solve [s]",
+        ylabel="relative error [dimensionless]",
     )

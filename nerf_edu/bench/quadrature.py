@@ -297,8 +297,8 @@ def plot(report: Report, path=None):
             pts = sorted((r["n"], r["error"]) for r in recs if r.get("study") == "convergence"
                          and r["problem"] == problem and r["method"] == rule)
             ax.loglog(*zip(*pts, strict=True), marker="o", ms=3, label=rule)
-        ax.set_xlabel("segments per ray N")
-        ax.set_ylabel("|error| of pixel colour (RMS)")
+        ax.set_xlabel("segments per ray N [count]")
+        ax.set_ylabel("|error| of pixel colour (RMS) [dimensionless]")
         ax.set_title(f"convergence: {problem}")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
@@ -309,7 +309,7 @@ def plot(report: Report, path=None):
         ax.loglog(*zip(*pts, strict=True), marker="o", ms=3, label=rule)
     rays = next((r["rays"] for r in recs if r.get("study") == "convergence"), "?")
     ax.set_xlabel(f"seconds for a batch of {rays} rays [s]")
-    ax.set_ylabel("|error| (RMS)")
+    ax.set_ylabel("|error| (RMS) [dimensionless]")
     ax.set_title("work–precision: smooth")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
@@ -320,8 +320,8 @@ def plot(report: Report, path=None):
         ax.imshow(grid, cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
         ax.set_xticks(range(len(deltas)), [f"{d:g}" for d in deltas])
         ax.set_yticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
-        ax.set_xlabel("δ (segment length)")
-        ax.set_ylabel("σ (density)")
+        ax.set_xlabel("δ (segment length) [length units]")
+        ax.set_ylabel("σ (density) [1/length units]")
         ax.set_title(f"sweep {form} {dt}: green = pass")
     ax = axes[1, 2]
     speed_recs = [r for r in recs if r.get("study") == "speed" and r.get("rays_per_s")]
@@ -329,7 +329,8 @@ def plot(report: Report, path=None):
     ax.barh(range(len(speed_recs)), [r["rays_per_s"] for r in speed_recs])
     ax.set_yticks(range(len(speed_recs)), labels, fontsize=6)
     ax.set_xscale("log")
-    ax.set_xlabel("rays per second (CPU)")
+    ax.set_xlabel("rays per second (CPU) [1/s]")
+    ax.set_ylabel("method, samples per ray N")
     ax.set_title("compositing speed")
     ax = axes[1, 3]
     term = sorted((r["epsilon"], r["error"], r["bound"], r["fraction"]) for r in recs
@@ -337,8 +338,8 @@ def plot(report: Report, path=None):
     eps = [x[0] for x in term]
     ax.loglog(eps, [max(x[1], 1e-17) for x in term], "o-", label="colour error (max)")
     ax.loglog(eps, [x[2] for x in term], "k--", label="bound ε·max|c - c_bg|")
-    ax.set_xlabel("termination threshold ε")
-    ax.set_ylabel("max |colour error|")
+    ax.set_xlabel("termination threshold ε [dimensionless]")
+    ax.set_ylabel("max |colour error| [dimensionless]")
     ax.set_title("early termination (skipped: " +
                  ", ".join(f"{x[3]:.0%}" for x in term) + ")", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)

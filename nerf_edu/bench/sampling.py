@@ -211,15 +211,16 @@ def plot(report: Report, path: str | Path | None = None):
             ns = np.array(sorted({r["n"] for r in recs}), dtype=float)
             ax.loglog(ns, 0.8276 / np.sqrt(ns), "k--", lw=1,
                       label=r"median of $D_n$ if correct, $0.83/\sqrt{n}$")
-            ax.set_xlabel("samples n (pooled over rays)")
-            ax.set_ylabel(r"KS distance $D_n$")
+            ax.set_xlabel("samples n (pooled over rays) [count]")
+            ax.set_ylabel(r"KS distance $D_n$ [dimensionless]")
             ax.set_title("sampler vs its pdf (KS)")
         elif part == "speed":
             labels = [f"{r['method']}\nn={r['n']}" for r in recs]
             ax.bar(range(len(recs)), [r["samples_per_second"] for r in recs],
                    color=["C0" if r["method"] == "sample_pdf" else "C1" for r in recs])
             ax.set_xticks(range(len(recs)), labels, fontsize=7)
-            ax.set_ylabel("samples per second")
+            ax.set_xlabel("sampler, samples per ray n")
+            ax.set_ylabel("samples per second [1/s]")
             ax.set_title(f"speed, {recs[0]['rays']} rays x 64 bins, float32")
         else:
             for name in dict.fromkeys(r["method"] for r in recs):

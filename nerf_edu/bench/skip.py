@@ -85,7 +85,7 @@ def plot(report: Report, path=None):
     rows = report.where(kind="render")
     names = [r["method"] for r in rows]
     axes[0].bar(names, [r["samples"] for r in rows], color="tab:blue")
-    axes[0].set_ylabel("field evaluations per ray")
+    axes[0].set_ylabel("field evaluations per ray [count]")
     axes[0].set_title("samples evaluated (held-out views)")
     axes[1].bar(names, [r["seconds"] for r in rows], color="tab:orange")
     axes[1].set_ylabel("render time [s]")
@@ -103,6 +103,9 @@ def plot(report: Report, path=None):
     axes[1].set_ylim(0, 1.2 * max(r["seconds"] for r in rows))
     axes[2].set_ylim(0, 1.3 * max(r["seconds_per_step"] for r in train))
     axes[2].set_title("training with and without skipping")
+    for ax in axes[:2]:
+        ax.set_xlabel("skip switches at render")
+    axes[2].set_xlabel("training run")
     for ax in axes:
         ax.tick_params(axis="x", labelsize=8)
         ax.grid(True, axis="y", alpha=0.3)
