@@ -393,6 +393,9 @@ def _check_options(args: argparse.Namespace) -> None:
                                 "--reenact, or pass a run trained on an INSTA folder")
     elif args.command == "scene" and args.action == "make":
         _check_folder_option("--out", args.out)
+        if args.out is not None and Path(args.out).is_dir() and any(Path(args.out).iterdir()):
+            raise UserError(f"--out: '{args.out}' is not empty and `scene make` writes a whole "
+                            "dataset into it; pass a new or empty folder")
         if not 1 <= args.size <= MAX_SCENE_SIZE:
             raise UserError(f"--size: must be a whole number of pixels in 1..{MAX_SCENE_SIZE}, "
                             f"got {args.size}; use e.g. 64")

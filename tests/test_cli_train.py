@@ -91,3 +91,13 @@ def test_strict_missing_images_subprocess(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
     assert "train/r_1" in lines[0] and "strict" in lines[0]
+
+
+def test_scene_make_never_writes_into_a_folder_that_holds_files(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "transforms.json").write_text("my own dataset\n")
+    err = _one_line_error(capsys, ["scene", "make", "sphere", "--out", str(out), "--size", "8"])
+    assert "is not empty" in err and "pass a new or empty folder" in err
+    assert [p.name for p in out.iterdir()] == ["transforms.json"]
+    assert (out / "transforms.json").read_text() == "my own dataset\n"
