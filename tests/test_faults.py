@@ -472,3 +472,22 @@ def test_out_of_memory_outside_a_step_is_one_line(tmp_path, capsys, reference, m
     err = _one_line_error(capsys, ["eval", str(run), "--device", "cpu"])
     assert err.startswith("nerf-edu: error: out of memory ([enforce fail")
     assert _snapshot(run) == before
+
+
+def test_a_run_written_meanwhile_is_not_overwritten(tmp_path, monkeypatch):
+    """Two `train --out RUN` started together: the one that locks second finds the other's
+    config.json and stops instead of overwriting it."""
+    import nerf_edu.train.trainer as trainer
+
+    run = tmp_path / "run"
+    real_load = trainer.load_dataset
+
+    def load_dataset(config):  # meanwhile, another process creates a run in the folder
+        run.mkdir()
+        (run / "config.json").write_text('{"theirs": true}\n')
+        return real_load(config)
+
+    monkeypatch.setattr(trainer, "load_dataset", load_dataset)
+    with pytest.raises(TrainError, match="already holds a run"):
+        train(_config(), out=run, show_progress=False)
+    assert (run / "config.json").read_text() == '{"theirs": true}\n'

@@ -531,7 +531,7 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     checkpoints = None if run_dir is None else run_dir / "checkpoints"
     guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=AvatarError, log=log,
                       lr=config.lr)
-    with lock_run_dir(run_dir, AvatarError):
+    with lock_run_dir(run_dir, AvatarError, new_run=not resume):
         if run_dir is not None and not resume:
             checkpoints.mkdir(parents=True, exist_ok=True)
             config.to_json(run_dir / "config.json")

@@ -108,10 +108,13 @@ def prepare_run_dir(config, run_dir: Path | None, resume: bool, *, resumable: se
 
 
 @contextlib.contextmanager
-def lock_run_dir(run_dir: Path | None, error: type[Exception]) -> Iterator[None]:
+def lock_run_dir(run_dir: Path | None, error: type[Exception],
+                 new_run: bool = False) -> Iterator[None]:
     """Hold an exclusive lock on ``RUN/.lock`` while training, so a second process training
     into the same folder stops with an error instead of interleaving checkpoints. The lock is
-    the kernel's (``flock``): a killed process releases it. No-op where ``fcntl`` is missing."""
+    the kernel's (``flock``): a killed process releases it. No-op where ``fcntl`` is missing.
+    ``new_run``: once locked, the folder must still hold no run (another process may have
+    written one since :func:`prepare_run_dir` looked)."""
     if run_dir is None:
         yield
         return
@@ -127,6 +130,10 @@ def lock_run_dir(run_dir: Path | None, error: type[Exception]) -> Iterator[None]
         except BlockingIOError:
             raise error(f"{run_dir}: another process is training into this folder; wait for it "
                         "or choose another --out") from None
+        if new_run and (run_dir / "config.json").is_file():
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            raise error(f"{run_dir}: already holds a run (written while this one loaded its "
+                        "data); pass --resume to continue it or choose another --out")
         try:
             yield
         finally:

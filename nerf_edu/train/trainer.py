@@ -268,7 +268,7 @@ def train(
     checkpoints = None if run_dir is None else run_dir / "checkpoints"
     guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=TrainError, log=log,
                       lr=config.lr)
-    with lock_run_dir(run_dir, TrainError):
+    with lock_run_dir(run_dir, TrainError, new_run=not resume):
         if run_dir is not None and not resume:  # only once data and model built: no empty runs
             checkpoints.mkdir(parents=True, exist_ok=True)
             config.to_json(run_dir / "config.json")
