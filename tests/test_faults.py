@@ -243,12 +243,12 @@ def _bad_config_json(run, other):
 
 
 DAMAGE = [
-    pytest.param(_truncate, "unreadable checkpoint", id="truncated"),
+    pytest.param(_truncate, "not a complete checkpoint (truncated", id="truncated"),
     pytest.param(_flip_bytes, "damaged checkpoint (its checksum does not match",
                  id="corrupted-bytes"),
-    pytest.param(_empty, "unreadable checkpoint", id="empty-file"),
-    pytest.param(_text, "unreadable checkpoint", id="text-file"),
-    pytest.param(_pickled_code, "unreadable checkpoint (UnpicklingError", id="pickled-code"),
+    pytest.param(_empty, "empty file (a write that never finished)", id="empty-file"),
+    pytest.param(_text, "not a complete checkpoint", id="text-file"),
+    pytest.param(_pickled_code, "unpickling them could run code (refused)", id="pickled-code"),
     pytest.param(_other_model, "a checkpoint of a --model ngp run", id="other-model"),
     pytest.param(_other_trainer, "a checkpoint of an avatar run", id="other-trainer"),
     pytest.param(_other_config, "written with another config (seed: checkpoint 5, run 0)",
@@ -439,7 +439,7 @@ def test_nan_in_the_avatar_trainer_stops_cleanly(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("damage, needle", [
-    pytest.param(_truncate, "unreadable checkpoint", id="truncated"),
+    pytest.param(_truncate, "not a complete checkpoint (truncated", id="truncated"),
     pytest.param(lambda run, other: shutil.copy(_newest(other["nerf"]), run / "checkpoints"
                                                 / "step_0000099.pt"),
                  "a checkpoint of a NeRF / grid run (--model nerf), not of this AvatarConfig "

@@ -108,6 +108,6 @@ def test_checkpoint_atomic_and_damaged(tmp_path):
     assert not path.exists()
     assert torch.equal(load_checkpoint(tmp_path / "step_0000009.pt")["w"], state["w"])
     (tmp_path / "step_0000009.pt").write_bytes(b"\x00" * 10)
-    with pytest.raises(CheckpointError, match="step_0000009.pt: unreadable checkpoint") as info:
+    with pytest.raises(CheckpointError, match="step_0000009.pt: not a complete checkpoint") as info:
         load_checkpoint(tmp_path / "step_0000009.pt")
     assert "\n" not in str(info.value)

@@ -110,6 +110,21 @@ def latest_checkpoint(folder: str | Path) -> Path | None:
     return found[-1] if found else None
 
 
+def _unreadable(path: Path, err: Exception) -> str:
+    """Why ``torch.load`` could not read ``path``, in words."""
+    import zipfile
+
+    if path.stat().st_size == 0:
+        return "empty file (a write that never finished)"
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive
+        return "not a complete checkpoint (truncated, or not a file torch.save wrote)"
+    if "Weights only load failed" in str(err):
+        return ("holds Python objects besides tensors, and unpickling them could run code "
+                "(refused)")
+    first_line = (str(err).splitlines() or [""])[0][:80]
+    return f"unreadable checkpoint ({type(err).__name__}: {first_line})"
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
     """Read a checkpoint with ``weights_only=True``; a damaged file is a one-line error."""
     path = Path(path)
@@ -118,11 +133,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     except FileNotFoundError:
         raise CheckpointError(f"{path}: checkpoint not found") from None
     except Exception as err:  # truncated zip, not a torch file, disallowed pickle, ...
-        first_line = (str(err).splitlines() or [""])[0][:80]
-        raise CheckpointError(
-            f"{path}: unreadable checkpoint ({type(err).__name__}: {first_line}); "
-            "delete it to resume from the one before"
-        ) from None
+        raise CheckpointError(f"{path}: {_unreadable(path, err)}; delete it to resume from the "
+                              "one before") from None
     if not isinstance(state, dict) or "step" not in state or "format" not in state:
         raise CheckpointError(f"{path}: not a nerf-edu checkpoint; move it out of checkpoints/")
     if state["format"] != FORMAT:
