@@ -9,6 +9,9 @@ POINT is where the N-th occurrence kills the process, as a crash or ``kill -9`` 
 ``eval``        inside the N-th held-out view's evaluation, after it was rendered
 ``render``      while the N-th PNG is written (a partial file on disk)
 
+and ``memory N`` caps the process's address space at what it uses after start-up plus N MiB
+(``RLIMIT_AS``, Linux), so that a large batch really runs out of memory.
+
 Nothing here is library code: the hooks wrap the library's functions from outside.
 """
 
@@ -18,6 +21,7 @@ import io
 import os
 import signal
 import sys
+from pathlib import Path
 
 
 def _die() -> None:
@@ -92,6 +96,16 @@ def install(point: str, n: int) -> None:
             _die()
 
         Image.Image.save = partial_save
+    elif point == "memory":
+        import resource
+
+        import nerf_edu.cli  # noqa: F401  (start-up imports count as used, not as headroom)
+
+        status = Path("/proc/self/status").read_text()
+        used_kib = int(next(line for line in status.splitlines()
+                            if line.startswith("VmSize:")).split()[1])
+        limit = used_kib * 1024 + n * 2**20
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     else:
         raise SystemExit(f"fault_driver: unknown point {point!r}")
 

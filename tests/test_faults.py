@@ -402,6 +402,22 @@ def test_out_of_memory_halves_the_batch_and_goes_on(monkeypatch):
     assert result.final["batch_rays"] == 16 and result.final["step"] == 8
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux") or torch.version.cuda is not None,
+                    reason="RLIMIT_AS caps the address space only on Linux; CUDA builds map "
+                           "large virtual areas at start-up")
+def test_a_real_out_of_memory_lowers_the_batch(tmp_path):
+    """Not simulated: the address space is capped 1 GiB above start-up, and one step of 65536
+    rays × 64 samples through a 64-wide MLP needs several GiB."""
+    run = tmp_path / "run"
+    argv = [*NERF, "--width", "64", "--n-coarse", "64", "--n-fine", "0", "--batch-rays", "65536",
+            "--steps", "2", "--eval-every", "2", "--out", str(run)]
+    proc = _cli(argv, fault=("memory", 1024))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "step 1: out of memory; retrying with --batch-rays 32768" in proc.stdout
+    (final,) = json.loads((run / "metrics.json").read_text())["records"]
+    assert 16 <= final["batch_rays"] < 65536 and final["step"] == 2
+
+
 def test_out_of_memory_at_the_smallest_batch_stops_cleanly(tmp_path, monkeypatch):
     run = tmp_path / "run"
     train(_config(steps=4), out=run, show_progress=False)
