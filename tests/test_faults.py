@@ -374,7 +374,7 @@ def test_one_bad_step_is_skipped_and_never_reaches_the_weights(monkeypatch, kind
     _poison(monkeypatch, "nerf", lambda n: n == 3, kind)
     lines = []
     result = train(_config(), show_progress=False, log=lines.append)
-    reason = "loss is nan" if kind == "loss" else "a gradient is NaN or inf"
+    reason = "loss is nan" if kind == "loss" else "the gradient is not finite (NaN or inf)"
     assert f"step 3: {reason}; update skipped (no NaN reaches the weights)" in lines
     assert result.final["skipped_steps"] == 1 and result.final["step"] == 8
     for module in result.fields.values():

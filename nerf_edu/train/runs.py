@@ -255,9 +255,10 @@ def take_step(loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> str | Non
     loss.backward()
     grads = [p.grad for group in optimizer.param_groups for p in group["params"]
              if p.grad is not None]
-    if grads and not bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
+    # one fused pass over all gradients (a NaN or inf anywhere makes the norm non-finite)
+    if grads and not bool(torch.nn.utils.get_total_norm(grads).isfinite()):
         optimizer.zero_grad(set_to_none=True)
-        return "a gradient is NaN or inf"
+        return "the gradient is not finite (NaN or inf)"
     optimizer.step()
     return None
 
