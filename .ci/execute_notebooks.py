@@ -266,6 +266,25 @@ def check_wrong_answers(extra_cells, source_cells, name: str) -> list[str]:
     return problems
 
 
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def describe_failure(nb, err: CellExecutionError) -> str:
+    """Which cell failed, on which line, with what: ``cell 27 (id f4061aa3), line `assert
+    gain > 0.0`: AssertionError: ...`` (an assert without a message says nothing by itself)."""
+    for index, cell in enumerate(nb.cells):
+        for out in cell.get("outputs", []) if cell.cell_type == "code" else []:
+            if out.get("output_type") == "error":
+                lines = [ANSI.sub("", t) for t in out.get("traceback", [])]
+                arrows = [ln.split("---->", 1)[1].strip() for tb in lines
+                          for ln in tb.splitlines() if "---->" in ln]
+                where = f", line `{arrows[-1].split(' ', 1)[-1].strip()}`" if arrows else ""
+                return (f"cell {index} (id {cell.get('id')}){where}: {out.get('ename')}: "
+                        f"{out.get('evalue')}")
+    text = str(err).strip()
+    return text.splitlines()[-1] if text else repr(err)
+
+
 def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, list[str]]:
     nb = nbformat.read(path, as_version=4)
     problems = check_source(nb, path.name)
@@ -297,8 +316,7 @@ def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, list[str]]:
         client.execute()
     except CellExecutionError as err:
         stopped = True
-        text = str(err).strip()
-        problems.append(f"{path.name}: {text.splitlines()[-1] if text else repr(err)}")
+        problems.append(f"{path.name}: {describe_failure(nb, err)}")
     finally:
         for key, value in saved.items():
             if value is None:

@@ -18,7 +18,7 @@ Records (one per measured point):
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -187,7 +187,7 @@ def render_view(field, origins, directions, aabb, *, step_size, grid=None, epsil
                                background=background, chunk=chunk)
 
 
-def fit_field(
+def fit_steps(
     field: torch.nn.Module,
     data,
     *,
@@ -204,7 +204,8 @@ def fit_field(
     eval_every: int | None = None,
     eval_views: int = 1,
     seed: int = 0,
-) -> list[dict]:
+    show_progress: bool = True,
+) -> Iterator[dict | None]:
     """Train ``field`` on ``data`` (a :class:`nerf_edu.data.Dataset`) with the packed renderer:
     sample rays → march (occupancy grid when ``use_grid``) → terminate early (``epsilon``) →
     query field → composite → MSE → Adam step; the grid is updated every ``grid_every`` steps
@@ -218,6 +219,10 @@ def fit_field(
     runs: the grid is updated every 8 steps (instant-ngp: 16), and early termination is off
     (``epsilon=0``): its density-only pass costs about as much as it saves while the field is
     still semi-transparent (``bench skip`` measures it).
+
+    A generator: it yields after every step — the evaluation record after an evaluation, else
+    None — so that :func:`fit_interleaved` can take several fields one step at a time.
+    :func:`fit_field` runs it to the end and returns the records.
     """
     from nerf_edu.train.metrics import psnr
     from nerf_edu.train.rendering import ray_bounds
@@ -237,8 +242,8 @@ def fit_field(
     density = _density_fn(field)
     params = sum(p.numel() for p in field.parameters())
     eval_every = eval_every or steps
-    history, seconds, samples_since, rays_since = [], 0.0, 0, 0
-    for step in progress(range(1, steps + 1), desc=method):
+    seconds, samples_since, rays_since = 0.0, 0, 0
+    for step in progress(range(1, steps + 1), desc=method, disable=not show_progress):
         with Stopwatch() as sw:
             if grid is not None and (step - 1) % grid_every == 0:
                 grid.update(step, density, step_size, generator=gen)
@@ -262,13 +267,45 @@ def fit_field(
                                      epsilon=epsilon, background=bg)
                 scores.append(psnr(rgb, data.val.images[v]))
             field.train()
-            history.append(record(method, seconds=seconds, psnr=float(sum(scores) / len(scores)),
-                                  steps=step, params=params, kind="fit",
-                                  samples=samples_since / max(1, rays_since),
-                                  loss=loss.item(), fraction_occupied=(
-                                      grid.fraction_occupied() if grid is not None else 1.0)))
+            samples = samples_since / max(1, rays_since)
             samples_since = rays_since = 0
-    return history
+            yield record(method, seconds=seconds, psnr=float(sum(scores) / len(scores)),
+                         steps=step, params=params, kind="fit", samples=samples,
+                         loss=loss.item(), fraction_occupied=(
+                             grid.fraction_occupied() if grid is not None else 1.0))
+        else:
+            yield None
+
+
+def fit_field(field: torch.nn.Module, data, **kwargs) -> list[dict]:
+    """Train ``field`` on ``data`` (:func:`fit_steps`, same arguments) and return one record
+    per evaluation."""
+    return [r for r in fit_steps(field, data, **kwargs) if r is not None]
+
+
+def fit_interleaved(jobs: Sequence[tuple[torch.nn.Module, dict]], data,
+                    desc: str = "fits") -> list[dict]:
+    """Train several fields on ``data`` one step each in turn (``jobs``: ``(field, kwargs of
+    fit_steps)``), so that a change of the machine's load during the run slows all of them
+    alike and the ratios of their training times are measured in one run. Records of each job
+    in the order of ``jobs``; each run is what :func:`fit_field` gives up to the interleaving of
+    the global random stream (deterministic for a given list of jobs)."""
+    runs = [fit_steps(field, data, **{**kw, "show_progress": False}) for field, kw in jobs]
+    histories: list[list[dict]] = [[] for _ in runs]
+    active = list(range(len(runs)))
+    total = sum(int(kw["steps"]) for _, kw in jobs)
+    with progress(total=total, desc=desc) as bar:
+        while active:
+            for i in list(active):
+                try:
+                    rec = next(runs[i])
+                except StopIteration:
+                    active.remove(i)
+                    continue
+                bar.update(1)
+                if rec is not None:
+                    histories[i].append(rec)
+    return [r for h in histories for r in h]
 
 
 def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds") -> float:
@@ -292,12 +329,11 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None
     (same rays, samples, occupancy grid and early termination), so only the field differs."""
     data = _scene(fast, scene_size)
     steps = steps or (40 if fast else 600)
-    out = []
-    for name, (kind, cfg) in (models or FIG2_MODELS).items():
-        field = build_model(kind, cfg, data.aabb)
-        lr = 5e-3 if kind == "nerf" else 1e-2
-        out += fit_field(field, data, steps=steps, method=name, lr=lr,
-                         batch_rays=256 if fast else 1024, eval_every=max(1, steps // 8))
+    jobs = [(build_model(kind, cfg, data.aabb),
+             dict(steps=steps, method=name, lr=5e-3 if kind == "nerf" else 1e-2,
+                  batch_rays=256 if fast else 1024, eval_every=max(1, steps // 8)))
+            for name, (kind, cfg) in (models or FIG2_MODELS).items()]
+    out = fit_interleaved(jobs, data, desc="Fig. 2 (interleaved)")
     target = max(r["psnr"] for r in out if r["method"] == next(iter(models or FIG2_MODELS)))
     for name in dict.fromkeys(r["method"] for r in out):
         hist = [r for r in out if r["method"] == name]
@@ -346,17 +382,17 @@ def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None) -
     data = _scene(fast)
     steps = steps or (40 if fast else 400)
     log2_sizes = log2_sizes or ((14, 18, 22) if fast else (14, 16, 18, 20, 22))
-    out = []
-    for log2 in log2_sizes:
-        kind, cfg = FIG2_MODELS["hash T=2^14"]
-        cfg = {**cfg, "encoding": {**cfg["encoding"], "log2_hashmap_size": log2}}
-        field = build_model(kind, cfg, data.aabb)
-        hist = fit_field(field, data, steps=steps, method=f"hash T=2^{log2}",
-                         batch_rays=256 if fast else 1024, eval_every=steps)
-        out.append({**hist[-1], "kind": "log2t", "log2_hashmap_size": log2,
-                    "table_params": field.encoding.n_params(),
-                    "seconds_per_step": hist[-1]["seconds"] / steps})
-    return out
+    kind, cfg = FIG2_MODELS["hash T=2^14"]
+    fields = [build_model(kind, {**cfg, "encoding": {**cfg["encoding"],
+                                                     "log2_hashmap_size": log2}}, data.aabb)
+              for log2 in log2_sizes]
+    jobs = [(field, dict(steps=steps, method=f"hash T=2^{log2}",
+                         batch_rays=256 if fast else 1024, eval_every=steps))
+            for field, log2 in zip(fields, log2_sizes, strict=True)]
+    finals = fit_interleaved(jobs, data, desc="log2 T (interleaved)")
+    return [{**rec, "kind": "log2t", "log2_hashmap_size": log2,
+             "table_params": field.encoding.n_params(), "seconds_per_step": rec["seconds"] / steps}
+            for rec, field, log2 in zip(finals, fields, log2_sizes, strict=True)]
 
 
 def fox_path():
