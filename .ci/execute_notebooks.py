@@ -37,7 +37,7 @@ from pathlib import Path
 
 import nbformat
 from nbclient import NotebookClient
-from nbclient.exceptions import CellExecutionError
+from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
 ROOT = Path(__file__).resolve().parents[1]
 # Seconds each chapter may take in fast mode on 2 cores (from the issues' acceptance criteria).
@@ -307,7 +307,9 @@ def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, list[str]]:
         audit.extend(dict(json.loads(line), cell_index=cell_index) for line in lines)
 
     client = NotebookClient(
-        nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}},
+        # fast mode: no cell may take longer than the whole chapter's budget; full size: no limit
+        nb, timeout=max(BUDGET_S.values()) if fast else None, kernel_name="python3",
+        resources={"metadata": {"path": str(path.parent)}},
         extra_arguments=[f"--IPKernelApp.exec_lines={setup}"], on_cell_executed=collect_audit,
     )
     start = time.perf_counter()
@@ -317,6 +319,10 @@ def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, list[str]]:
     except CellExecutionError as err:
         stopped = True
         problems.append(f"{path.name}: {describe_failure(nb, err)}")
+    except CellTimeoutError:
+        stopped = True
+        problems.append(f"{path.name}: a cell ran longer than {client.timeout} s (the largest "
+                        "chapter budget); make the fast mode smaller")
     finally:
         for key, value in saved.items():
             if value is None:
