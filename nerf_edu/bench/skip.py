@@ -6,7 +6,8 @@ Two switches: the occupancy grid (samples only in occupied cells) and early ray 
 - ``kind="train"``: an NGP field trained on the built-in scene with both skips and with none,
   at equal steps: seconds per step, samples evaluated per ray, held-out PSNR;
 - ``kind="render"``: the model trained with both skips, rendered on held-out views with each
-  combination of switches: samples evaluated per ray (field queries, including the density
+  combination of switches (the grid: :data:`RENDER_GRID_UPDATES` full updates of the trained
+  field's density): samples evaluated per ray (field queries, including the density
   queries of the termination pass), seconds, PSNR, and the PSNR difference to rendering with
   no skip at all (the exact fixed-step quadrature of the same field).
 """
@@ -24,6 +25,8 @@ __all__ = ["COLUMNS", "SWITCHES", "plot", "run"]
 COLUMNS = ["method", "kind", "grid", "termination", "samples", "seconds", "seconds_per_step",
            "psnr", "psnr_loss", "steps"]
 
+#: Full updates of the render-time occupancy grid (each evaluates every cell at a random point).
+RENDER_GRID_UPDATES = 16
 #: name -> (occupancy grid on, early termination epsilon)
 SWITCHES = {"no skip": (False, 0.0), "occupancy grid": (True, 0.0),
             "early termination": (False, 1e-4), "both": (True, 1e-4)}
@@ -50,8 +53,13 @@ def run(fast: bool = False) -> Report:
     # the model trained with both skips, rendered with every combination of switches
     field = trained["both"]
     step_size = float((data.aabb[1] - data.aabb[0]).norm()) / 96
-    grid = OccupancyGrid(data.aabb, resolution=32, warmup_steps=1)
-    grid.update(0, field.density, step_size, generator=torch.Generator().manual_seed(0))
+    # the grid from 16 updates of every cell, each at a fresh random point per cell: one update
+    # samples a single point per cell and misses thin occupied parts (at 64 px it cost 1.7 dB;
+    # 4 updates 0.2 dB, 16 none)
+    grid = OccupancyGrid(data.aabb, resolution=32, warmup_steps=RENDER_GRID_UPDATES)
+    generator = torch.Generator().manual_seed(0)
+    for k in range(RENDER_GRID_UPDATES):
+        grid.update(k, field.density, step_size, generator=generator)
     views = min(2 if fast else 4, len(data.val))
     rows = []
     for name, (use_grid, eps) in SWITCHES.items():
