@@ -73,6 +73,7 @@ from nerf_edu.train.runs import (
     take_step,
     write_png,
 )
+from nerf_edu.train.trainer import resolve_device
 
 __all__ = [
     "AVATAR_MODELS",
@@ -442,14 +443,6 @@ def learning_rate(config: AvatarConfig, step: int) -> float:
     return config.lr * (config.lr_final / config.lr) ** (min(step, config.steps) / config.steps)
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise AvatarError("device: CUDA was asked for but no GPU is visible; use --device cpu")
-    return torch.device(name)
-
-
 def _to_uint8(image: torch.Tensor) -> np.ndarray:
     return (image.detach().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
@@ -472,7 +465,7 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     """
     run_dir = None if out is None else Path(out)
     ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=AvatarError)
-    device = _device(config.device)
+    device = resolve_device(config.device)
     # a damaged or foreign checkpoint stops here, before the (slow) sample preparation
     state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
                                                       device=device)
@@ -592,7 +585,7 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
 
 def load_avatar_run(run_dir: str | Path, device: str = "auto"):
     """``(config, field, splits, state)`` of a run folder, from its newest checkpoint."""
-    dev = _device(device)
+    dev = resolve_device(device)
     config, ckpt, state = open_run(run_dir, AvatarConfig, resumable=RESUMABLE,
                                    error=AvatarError, device=dev)
     splits = load_avatar_data(config, show_progress=False)
@@ -609,7 +602,7 @@ def evaluate_avatar_run(run_dir: str | Path, device: str = "auto",
     config, field, splits, state = load_avatar_run(run_dir, device)
     test = prepare_split(splits["test"], n_samples=config.n_samples, threshold=config.threshold,
                          workers=config.workers, show_progress=show_progress)
-    ev = evaluate_avatar(field, test.to(_device(device)), config.model == "static")
+    ev = evaluate_avatar(field, test.to(resolve_device(device)), config.model == "static")
     rec = record(config.method, seconds=float(state["train_seconds"]), psnr=ev["psnr"],
                  ssim=ev["ssim"], step=int(state["step"]), split="test", frames=ev["frames"],
                  eval_seconds=ev["seconds"], dropped_fraction=test.stats["dropped"],
@@ -640,7 +633,8 @@ def render_avatar_run(run_dir: str | Path, *, reenact: str | Path | None = None,
         split, name = _reenact_split(Path(reenact), splits["train"]), "reenact"
     folder = Path(out) if out is not None else run_dir / "renders" / name
     data = prepare_split(split, n_samples=config.n_samples, threshold=config.threshold,
-                         workers=config.workers, show_progress=show_progress).to(_device(device))
+                         workers=config.workers, show_progress=show_progress)
+    data = data.to(resolve_device(device))
     frames, paths = [], []
     for j in range(data.n_frames):
         image, _ = render_frame(field, data, j, config.model == "static")
