@@ -141,26 +141,22 @@ class AvatarConfig(JsonConfig):
     workers: int = 2
 
     def __post_init__(self) -> None:
-        from nerf_edu.train.config import check_device, check_scene_size
+        from nerf_edu.train.config import (
+            check_device,
+            check_positive_ints,
+            check_positive_numbers,
+            check_scene_size,
+        )
 
         if isinstance(self.eval_frames, bool) or not isinstance(self.eval_frames, int) or \
                 self.eval_frames < 0:
             raise ValueError(f"eval_frames: must be an integer >= 0 (0 = every test frame), got "
                              f"{self.eval_frames!r}; use 0 or more")
-        for name in ("scene_frames", "n_samples", "steps", "batch_rays",
-                     "eval_every", "checkpoint_every", "keep_checkpoints",
-                     "workers", "scene_test"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
-                                 "integer >= 1")
+        check_positive_ints(self, ("scene_frames", "n_samples", "steps", "batch_rays",
+                                   "eval_every", "checkpoint_every", "keep_checkpoints",
+                                   "workers", "scene_test"))
         check_scene_size("scene_size", self.scene_size)
-        for name in ("lr", "lr_final", "threshold", "huber_delta"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, (int, float))
-                                               and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
-                                 "finite number > 0")
+        check_positive_numbers(self, ("lr", "lr_final", "threshold", "huber_delta"))
         if self.model not in AVATAR_MODELS:
             raise ValueError(f"model: must be one of {AVATAR_MODELS}, got {self.model!r}; use "
                              "one of those")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 __all__ = ["GRID_FIELDS", "MAX_SCENE_SIZE", "MODELS", "JsonConfig", "TrainConfig", "check_device",
+           "check_positive_ints", "check_positive_numbers", "check_scene_size",
            "merge_field_config"]
 
 #: Models the trainer can build (their specs: nerf_edu.train.models.REGISTRY).
@@ -44,6 +45,27 @@ def check_device(device: object) -> None:
     if not (isinstance(device, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?", device)):
         raise ValueError(f"device: expected auto, cpu, cuda or cuda:N, got {device!r}; use one "
                          "of those")
+
+
+def check_positive_ints(config: object, names: tuple[str, ...]) -> None:
+    """Raise ValueError naming the first of ``config``'s fields ``names`` that is not an
+    integer >= 1 (a huge count is valid: steps=10**9 trains until stopped)."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
+                             "integer >= 1")
+
+
+def check_positive_numbers(config: object, names: tuple[str, ...]) -> None:
+    """Raise ValueError naming the first of ``config``'s fields ``names`` that is not a finite
+    number > 0."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not (isinstance(value, (int, float))
+                                           and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
+                             "finite number > 0")
 
 
 def check_scene_size(name: str, value: object) -> None:
@@ -193,27 +215,17 @@ class TrainConfig(JsonConfig):
 
     def validate(self) -> None:
         """Raise one ValueError naming the option and the fix for an unusable value."""
-        positive_ints = ("width", "depth", "n_coarse", "steps", "batch_rays",
-                         "eval_every", "eval_views", "checkpoint_every", "keep_checkpoints",
-                         "chunk_rays", "grid_resolution", "grid_every")
-        for name in positive_ints:  # a huge count is valid (steps=10**9: train until stopped)
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
-                                 "integer >= 1")
+        check_positive_ints(self, ("width", "depth", "n_coarse", "steps", "batch_rays",
+                                   "eval_every", "eval_views", "checkpoint_every",
+                                   "keep_checkpoints", "chunk_rays", "grid_resolution",
+                                   "grid_every"))
         check_scene_size("scene_size", self.scene_size)
         for name in ("n_fine", "n_frequencies", "seed", "sh_degree"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name}: must be an integer >= 0, got {value!r}; use 0 or "
                                  "more")
-        for name in ("lr", "lr_final", "near_min"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                math.isfinite(value) and value > 0
-            ):
-                raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
-                                 "finite number > 0")
+        check_positive_numbers(self, ("lr", "lr_final", "near_min"))
         if self.step_size is not None and (
             isinstance(self.step_size, bool) or not isinstance(self.step_size, (int, float))
             or not (math.isfinite(self.step_size) and self.step_size > 0)
