@@ -78,8 +78,9 @@ def _user_errors():
     """The error types whose message is meant for the user (one line, exit 2)."""
     from nerf_edu.data import DatasetError
     from nerf_edu.train import CheckpointError, TrainError
+    from nerf_edu.train.device import DeviceError
 
-    return (DatasetError, CheckpointError, TrainError)
+    return (DatasetError, CheckpointError, TrainError, DeviceError)
 
 
 def _one_line_warnings() -> None:
@@ -92,14 +93,15 @@ def _one_line_warnings() -> None:
     warnings.showwarning = show
 
 
-#: `nerf-edu train` options of the avatar trainer (nerf_edu.avatar.train.AvatarConfig).
+#: `nerf-edu train` options of the avatar trainer (nerf_edu.avatar.config.AvatarConfig).
 _AVATAR_OPTIONS = ("model", "scene_size", "steps", "batch_rays", "lr", "eval_every",
                    "checkpoint_every", "seed", "device", "expression", "n_samples",
-                   "scene_frames")
+                   "scene_frames", "eval_frames", "frames_per_step")
 
 
 def _wants_avatar(args: argparse.Namespace) -> bool:
-    from nerf_edu.avatar.train import AVATAR_MODELS, is_avatar_run, is_insta_folder
+    from nerf_edu.avatar.config import AVATAR_MODELS
+    from nerf_edu.avatar.runs import is_avatar_run, is_insta_folder
 
     if args.model is not None:
         return args.model in AVATAR_MODELS
@@ -111,7 +113,8 @@ def _wants_avatar(args: argparse.Namespace) -> bool:
 
 
 def _cmd_train_avatar(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.train import AvatarError, main_job
+    from nerf_edu.avatar.config import AvatarError
+    from nerf_edu.avatar.runs import main_job
 
     foreign = [k for k in _TRAIN_OPTIONS
                if k not in _AVATAR_OPTIONS and getattr(args, k) is not None]
@@ -187,7 +190,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.train import AvatarError, evaluate_avatar_run, is_avatar_run
+    from nerf_edu.avatar.config import AvatarError
+    from nerf_edu.avatar.runs import evaluate_avatar_run, is_avatar_run
     from nerf_edu.train import evaluate_run
 
     _one_line_warnings()
@@ -209,7 +213,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.train import AvatarError, is_avatar_run, render_avatar_run
+    from nerf_edu.avatar.config import AvatarError
+    from nerf_edu.avatar.runs import is_avatar_run, render_avatar_run
     from nerf_edu.train import render_run
 
     _one_line_warnings()
@@ -343,7 +348,7 @@ def _real(text: str) -> float:
 #: that only the avatar trainer reads: given to the other trainer they would be ignored.
 _NERF_ONLY_FLAGS = {"strict": "--strict", "no_occupancy": "--no-occupancy",
                     "random_background": "--random-background"}
-_AVATAR_ONLY = ("expression", "n_samples", "scene_frames")
+_AVATAR_ONLY = ("expression", "n_samples", "scene_frames", "eval_frames", "frames_per_step")
 
 
 def _check_folder_option(flag: str, path: str | None) -> None:
@@ -381,7 +386,7 @@ def _check_options(args: argparse.Namespace) -> None:
     elif args.command == "render":
         _check_folder_option("--out", args.out)
         if args.reenact is not None:
-            from nerf_edu.avatar.train import is_avatar_run, is_insta_folder
+            from nerf_edu.avatar.runs import is_avatar_run, is_insta_folder
 
             if not is_insta_folder(args.reenact):
                 raise UserError(f"--reenact: '{args.reenact}' is not an INSTA folder (no "
@@ -448,6 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="avatar: samples per ray before the mesh-distance skip")
     p_train.add_argument("--scene-frames", dest="scene_frames", type=_whole,
                          help="avatar: frames of the built-in head sequence")
+    p_train.add_argument("--eval-frames", dest="eval_frames", type=_whole,
+                         help="avatar: test frames scored at each periodic evaluation, evenly "
+                              "spaced (0 = all; the final evaluation scores all)")
+    p_train.add_argument("--frames-per-step", dest="frames_per_step", type=_whole,
+                         help="avatar: random training frames each step draws its rays from")
     p_train.set_defaults(func=_cmd_train)
 
     for name, func, text in (("eval", _cmd_eval, "metrics of a run on held-out views"),

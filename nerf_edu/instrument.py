@@ -64,10 +64,13 @@ def fast_mode(default: bool = False) -> bool:
 
 
 def progress(iterable: Iterable | None = None, **kwargs: Any):
-    """A tqdm progress bar (the project's one progress display), quiet when not on a terminal
-    unless asked, so that notebook outputs and CI logs stay readable."""
+    """A tqdm progress bar (the project's one progress display), shown only on a terminal
+    (``disable=False`` means "where it can be seen": tqdm's ``disable=None``), so that notebook
+    outputs, CI logs and captured error output stay readable; ``disable=True`` hides it."""
     from tqdm.auto import tqdm
 
+    if kwargs.get("disable") is False:
+        kwargs["disable"] = None
     kwargs.setdefault("leave", False)
     kwargs.setdefault("mininterval", 1.0)
     return tqdm(iterable, **kwargs)

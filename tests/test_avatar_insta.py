@@ -126,3 +126,53 @@ def test_ict_scene(shared_data, tmp_path):
     assert train.vertices.shape[1] == len(train.canonical)
     lo, hi = train.aabb(0.0)
     assert 0.15 < (hi - lo).max() < 0.5  # metres: a head, not centimetres
+
+
+def test_open_reads_no_frame_until_asked(scene, tmp_path):
+    """open_insta checks the small things at once and each frame's files on first use: a
+    broken image is only found when its frame is read, with the loader's message."""
+    from nerf_edu.avatar.insta import open_insta
+
+    root = _copy(scene, tmp_path)
+    (root / "images" / "00003.png").write_bytes(b"\x89PNG\r\n\x1a\nnot a png")
+    frames = open_insta(root, "train")
+    assert len(frames) == 5 and frames.n_read == 0
+    eager = load_insta(scene, "train")
+    f0 = frames.frame(0)
+    assert frames.n_read == 1 and frames.frame(0) is f0  # read once, kept
+    assert f0.image.dtype == np.uint8 and f0.alpha.dtype == np.uint8
+    assert f0.vertices.dtype == np.float32
+    np.testing.assert_allclose(f0.image / 255, eager.images[0], atol=1e-7)
+    np.testing.assert_allclose(f0.vertices, eager.vertices[0], atol=1e-7)
+    np.testing.assert_array_equal(frames.c2w, eager.c2w)
+    with pytest.raises(DatasetError, match=r"transforms_train.json: frames\[3\].file_path"):
+        frames.frame(3)
+    assert frames.nbytes == f0.nbytes
+
+
+def test_background_reads_report_the_first_error(scene, tmp_path):
+    from nerf_edu.avatar.insta import open_insta
+
+    root = _copy(scene, tmp_path)
+    (root / "meshes" / "00004.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    frames = open_insta(root, "train", load_depth=False, load_seg=False)
+    frames.prefetch(workers=2)
+    with pytest.raises(DatasetError, match="00004.obj"):
+        frames.wait()
+    with pytest.raises(DatasetError, match="00004.obj"):
+        frames.check()
+    assert frames.n_read == 4  # the others were read
+    frames.close()
+
+
+def test_subset_and_concat_keep_frame_order(scene):
+    from nerf_edu.avatar.insta import InstaFrames, open_insta
+
+    parts = [open_insta(scene, s, load_depth=False, load_seg=False)
+             for s in ("train", "val", "test")]
+    every = InstaFrames.concat(parts, "all")
+    assert every.frame_ids.tolist() == list(range(8))  # val repeats test frames: once each
+    sub = every.subset([6, 1], split="two")
+    assert sub.frame_ids.tolist() == [6, 1] and sub.split == "two" and sub.n_read == 0
+    np.testing.assert_array_equal(sub.frame(0).image, parts[2].frame(1).image)
+    np.testing.assert_array_equal(sub.c2w[1], parts[0].c2w[1])

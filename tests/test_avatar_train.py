@@ -1,4 +1,5 @@
-"""The avatar trainer: learning, checkpoints and resume, evaluation, renders, reenactment."""
+"""The avatar trainer: learning, checkpoints and resume, evaluation, renders, reenactment;
+frames read on first use, and bad frames found while training."""
 
 from __future__ import annotations
 
@@ -7,13 +8,9 @@ import json
 import pytest
 import torch
 
-from nerf_edu.avatar.train import (
-    AvatarConfig,
-    AvatarError,
-    evaluate_avatar_run,
-    render_avatar_run,
-    train_avatar,
-)
+from nerf_edu.avatar.config import AvatarConfig, AvatarError
+from nerf_edu.avatar.runs import evaluate_avatar_run, render_avatar_run
+from nerf_edu.avatar.train import eval_indices, train_avatar
 
 SMALL = dict(scene_size=32, scene_frames=12, scene_test=2, n_samples=20, batch_rays=256,
              workers=2, field={"encoding": {"otype": "HashGrid", "n_levels": 6,
@@ -106,3 +103,68 @@ def test_reenact_with_a_new_sequence(trained, tmp_path):
     paths = render_avatar_run(trained.run_dir, reenact=driver, out=tmp_path / "re",
                               device="cpu", show_progress=False)
     assert len(paths) == 5 and paths[-1].name == "reenact.gif"
+
+
+def test_a_step_reads_only_the_frames_it_draws():
+    """Nothing is prepared before the first step: a run of one step with 2 frames per step
+    and no background reader has read 2 training frames (and built their geometry), not 10."""
+    cfg = AvatarConfig(**{**SMALL, "workers": 0}, steps=1, eval_every=1, frames_per_step=2)
+    result = train_avatar(cfg, show_progress=False)
+    train = result.data.train
+    assert len(train) == 10 and train.frames.n_read == 2
+    assert train.stats["geometry_builds"] == 2
+    assert result.final["frames_read"] == 2 and result.first_step_seconds > 0
+
+
+def test_eval_indices_spread_over_the_split():
+    assert eval_indices(24, 4) == [0, 8, 15, 23]
+    assert eval_indices(5, 0) == [0, 1, 2, 3, 4] and eval_indices(3, 7) == [0, 1, 2]
+
+
+def _scene_with_a_broken_frame(tmp_path, frame: int):
+    from nerf_edu.avatar.scene import make_head_scene
+
+    root = make_head_scene(tmp_path / "data", size=16, n_frames=14, n_test=2, n_val=1,
+                           subdivisions=3, show_progress=False)
+    (root / "images" / f"{frame:05d}.png").write_bytes(b"\x89PNG\r\n\x1a\ngarbage")
+    return root
+
+
+def test_a_broken_frame_found_while_training_leaves_a_new_run_folder_as_it_was(tmp_path):
+    """A frame read on first use (here by the background reader, since one step draws only
+    2 of the 12 training frames) that turns out broken stops the run with the loader's
+    one-line message; the new run had no checkpoint yet, so its folder is as it was."""
+    from nerf_edu.data.errors import DatasetError
+
+    root = _scene_with_a_broken_frame(tmp_path, 9)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    cfg = AvatarConfig(data=str(root), steps=1, eval_every=1, frames_per_step=2,
+                       batch_rays=16, n_samples=8)
+    with pytest.raises(DatasetError, match=r"frames\[9\].file_path"):
+        train_avatar(cfg, out=out, show_progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    with pytest.raises(DatasetError):
+        train_avatar(cfg, out=tmp_path / "new", show_progress=False)
+    assert not (tmp_path / "new").exists()
+
+
+def test_undo_new_run_keeps_a_run_that_has_a_checkpoint(tmp_path):
+    from nerf_edu.train.checkpoint import save_checkpoint
+    from nerf_edu.train.runs import undo_new_run
+
+    class Bad(ValueError):
+        pass
+
+    run = tmp_path / "run"
+    with pytest.raises(Bad), undo_new_run(run, (Bad,)):
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "config.json").write_text("{}")
+        save_checkpoint(run / "checkpoints", 1, {"x": torch.zeros(1)})
+        raise Bad("a broken frame")
+    assert (run / "config.json").is_file() and (run / "checkpoints" / "step_0000001.pt").is_file()
+    with pytest.raises(KeyError), undo_new_run(tmp_path / "other", (Bad,)):
+        (tmp_path / "other").mkdir()
+        raise KeyError("not a data error: left alone")
+    assert (tmp_path / "other").is_dir()

@@ -1287,13 +1287,14 @@ def test_outside_paths_allowed_when_asked(tmp_path, sources):
     got = load_insta(root, "train", load_depth=False, load_seg=False, allow_outside=True)
     np.testing.assert_array_equal(got.vertices, want.vertices)
     # the avatar trainer passes the flag through (`nerf-edu train --data DIR --allow-outside-…`)
-    from nerf_edu.avatar.train import AvatarConfig, load_avatar_data
+    from nerf_edu.avatar.config import AvatarConfig
+    from nerf_edu.avatar.train import load_avatar_data
     from nerf_edu.data import DatasetError
 
-    got = load_avatar_data(AvatarConfig(data=str(root), allow_outside_paths=True), False)
-    np.testing.assert_array_equal(got["train"].vertices, want.vertices)
+    got = load_avatar_data(AvatarConfig(data=str(root), allow_outside_paths=True))
+    np.testing.assert_array_equal(got.train.frames.frame(0).vertices, want.vertices[0])
     with pytest.raises(DatasetError, match="mesh_path.*outside"):
-        load_avatar_data(AvatarConfig(data=str(root)), False)
+        load_avatar_data(AvatarConfig(data=str(root)))
 
 
 def test_huge_step_count_is_valid():

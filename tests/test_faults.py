@@ -42,7 +42,7 @@ NGP = ["train", "--model", "ngp", "--scene", "sphere", "--scene-size", "12", "--
        "64", "--eval-views", "1", "--steps", "12", "--eval-every", "4", "--checkpoint-every",
        "4", "--grid-every", "2", "--field", '{"encoding": {"log2_hashmap_size": 10}}',
        "--device", "cpu"]
-#: The avatar main job at its smallest: 16 px, 12 frames (8 test), 8 steps.
+#: The avatar main job at its smallest: 16 px, 12 frames (the last 2 are the test split), 8 steps.
 AVATAR = ["train", "--scene-size", "16", "--scene-frames", "12", "--steps", "8",
           "--eval-every", "4", "--checkpoint-every", "4", "--batch-rays", "64",
           "--n-samples", "12", "--device", "cpu"]
@@ -107,7 +107,7 @@ CRASHES = [
     pytest.param("nerf", ("render", 3), 8, id="nerf-writing-render-12"),
     pytest.param("ngp", ("checkpoint", 2), 4, id="ngp-writing-checkpoint-8"),
     pytest.param("avatar", ("step", 6), 4, id="avatar-inside-step-6"),
-    pytest.param("avatar", ("eval", 9), 4, id="avatar-evaluating-step-8"),
+    pytest.param("avatar", ("eval", 3), 4, id="avatar-evaluating-step-8"),
 ]
 
 

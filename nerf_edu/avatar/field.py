@@ -4,12 +4,13 @@ the canonical space, looked up in a hash grid, conditioned on the expression.
 For a camera ray of frame :math:`f` with samples :math:`\mathbf p_i = \mathbf o + t_i\mathbf d`:
 
 1. **skip** — samples farther than :math:`\epsilon` (INSTA: 2.5 cm) from the frame's tracked mesh
-   are dropped before anything is evaluated (:func:`frame_samples`). A conservative voxel test
-   (:class:`NearMeshGrid`) discards most of them without a nearest-triangle query; the exact
-   query (:class:`~nerf_edu.avatar.nearest.NearestTriangle`) decides the rest.
+   are dropped before anything is evaluated (:func:`nerf_edu.avatar.band.march_rays`). A
+   conservative voxel band (:class:`~nerf_edu.avatar.band.BandGrid`) discards most of them
+   without a nearest-triangle query; the exact query (:mod:`nerf_edu.avatar.bvh`) decides the
+   rest.
 2. **deform** — each kept sample is mapped through its nearest triangle,
    :math:`\mathbf p' = a' + M'M^{-1}(\mathbf p - a)`, and its view direction rotated,
-   :math:`\mathbf d' = T'T^\top\mathbf d` (:func:`nerf_edu.avatar.deform.to_canonical`).
+   :math:`\mathbf d' = T'T^\top\mathbf d` (:mod:`nerf_edu.avatar.deform`).
 3. **field** — :class:`AvatarField`:
 
    .. math::
@@ -42,23 +43,20 @@ A **static NeRF** baseline is the same field on world coordinates with no expres
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M, TriangleFrames, to_canonical
-from nerf_edu.avatar.nearest import NearestTriangle
+from nerf_edu.avatar.band import RaySamples
 from nerf_edu.fields.encoding import make_encoding
 from nerf_edu.fields.field import FieldOutput
 from nerf_edu.fields.hashgrid import HashGrid
 from nerf_edu.fields.mlp import MLP
 from nerf_edu.fields.ngp import trunc_exp
 from nerf_edu.render.packed import composite_packed
-from nerf_edu.render.rays import ray_aabb
 
 __all__ = [
     "CONDITIONING",
@@ -66,9 +64,6 @@ __all__ = [
     "DEFAULT_AVATAR_CONFIG",
     "INSTA_HASHGRID",
     "AvatarField",
-    "FrameSamples",
-    "NearMeshGrid",
-    "frame_samples",
     "mouth_region",
     "render_samples",
 ]
@@ -230,160 +225,21 @@ class AvatarField(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# The skip: a conservative voxel test, then the exact distance
+# Rendering packed samples
 # --------------------------------------------------------------------------------------------
 
 
-class NearMeshGrid(NamedTuple):
-    r"""Voxels that may lie within ``threshold`` of a mesh: a superset of the true band.
-
-    Built from the triangle groups of a :class:`~nerf_edu.avatar.nearest.NearestTriangle`
-    (triangles of bounding radius :math:`R_t \le R_G` around centroid :math:`g_t`). A point
-    :math:`\mathbf p` within :math:`\epsilon` of triangle :math:`t` has
-    :math:`\lVert\mathbf p - g_t\rVert \le \epsilon + R_G`; a point and the centre of its
-    voxel are at most :math:`\tfrac{\sqrt3}{2}h` apart, so their voxel centres are at most
-    :math:`\epsilon + R_G + \sqrt3\,h` apart: mark every voxel whose Euclidean distance
-    transform (scipy) to a centroid voxel of the group is within that
-    bound. ``origin`` (3,), ``cell`` h (metres), ``occupied`` (X, Y, Z) bool."""
-
-    origin: Tensor
-    cell: float
-    occupied: Tensor
-
-    @classmethod
-    def build(cls, index: NearestTriangle, threshold: float, cell: float = 0.004) -> NearMeshGrid:
-        from scipy.ndimage import distance_transform_edt
-
-        slop = math.sqrt(3.0) * cell  # a point and its voxel centre are within √3/2 h
-        margin = threshold + index.bound + slop + cell
-        lo = index.vertices.min(0) - margin
-        hi = index.vertices.max(0) + margin
-        shape = tuple(int(n) for n in np.ceil((hi - lo) / cell).astype(np.int64) + 1)
-        occupied = np.zeros(shape, dtype=bool)
-        for ids, bound, _ in index.groups:
-            cells = np.floor((index.centroids[ids] - lo) / cell).astype(np.int64)
-            empty = np.ones(shape, dtype=bool)
-            empty[cells[:, 0], cells[:, 1], cells[:, 2]] = False
-            # Euclidean distance (metres) from each voxel centre to the nearest marked one.
-            dist = distance_transform_edt(empty, sampling=cell)
-            occupied |= dist <= threshold + bound + slop
-        return cls(torch.as_tensor(lo, dtype=torch.float64), float(cell),
-                   torch.from_numpy(occupied))
-
-    def contains(self, points: Tensor) -> Tensor:
-        """(N,) bool: True where the point's voxel is marked (never False for a point within
-        the threshold of the mesh)."""
-        ijk = torch.floor((points.double() - self.origin) / self.cell).long()
-        size = torch.tensor(self.occupied.shape)
-        ok = ((ijk >= 0) & (ijk < size)).all(-1)
-        ijk = torch.minimum(ijk.clamp(min=0), size - 1)
-        return ok & self.occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-
-    def bounds(self) -> tuple[Tensor, Tensor]:
-        """The grid's box (min, max corners), float64."""
-        size = torch.tensor(self.occupied.shape, dtype=torch.float64)
-        return self.origin, self.origin + size * self.cell
-
-
-class FrameSamples(NamedTuple):
-    r"""The kept samples of one frame's rays, packed ray by ray, front to back.
-
-    ``points`` (S, 3) canonical points p′ (world points when not deformed); ``directions``
-    (S, 3) unit view directions in the same space; ``ray_indices`` (S,) int64 into the frame's
-    R rays; ``deltas`` (S,) segment lengths (metres); ``t`` (S,) distances along the rays;
-    ``n_rays`` R; work counters ``n_samples`` (all samples on the rays), ``n_candidates``
-    (passed the voxel test, got an exact query), ``n_kept`` (S). ``steps`` (S, 3) is
-    :math:`\partial\mathbf p'/\partial t = M'M^{-1}\mathbf d` (``d`` itself when not deformed):
-    a sample moved by :math:`\delta t` along its ray moves to :math:`\mathbf p' + \delta t\,
-    \partial\mathbf p'/\partial t` while it keeps its triangle, which is how training jitters the
-    precomputed samples inside their segments without new nearest-triangle queries."""
-
-    points: Tensor
-    directions: Tensor
-    steps: Tensor
-    ray_indices: Tensor
-    deltas: Tensor
-    t: Tensor
-    n_rays: int
-    n_samples: int
-    n_candidates: int
-
-    @property
-    def n_kept(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def dropped(self) -> float:
-        """Fraction of the samples left out before the field is queried."""
-        return 1.0 - self.n_kept / max(self.n_samples, 1)
-
-
-def frame_samples(
-    origins: Tensor,
-    directions: Tensor,
-    index: NearestTriangle,
-    deformed: TriangleFrames | None,
-    canonical: TriangleFrames | None,
-    *,
-    n_samples: int = 64,
-    threshold: float = INSTA_DISTANCE_THRESHOLD_M,
-    grid: NearMeshGrid | None = None,
-    deform: bool = True,
-) -> FrameSamples:
-    r"""Sample rays (R, 3) of one frame at ``n_samples`` midpoints of equal segments between
-    where they enter and leave the near-mesh box, keep those within ``threshold`` metres of
-    the frame's mesh (``index``), and map them to canonical space (``deform``) through the
-    frames ``deformed`` / ``canonical`` of :func:`~nerf_edu.avatar.deform.triangle_frames`.
-
-    Samples are deterministic (midpoints), so a frame's samples are computed once and reused
-    by every training step and by evaluation.
-    """
-    if grid is None:
-        grid = NearMeshGrid.build(index, threshold)
-    o = torch.as_tensor(origins, dtype=torch.float64).reshape(-1, 3)
-    d = torch.as_tensor(directions, dtype=torch.float64).reshape(-1, 3)
-    n_rays = o.shape[0]
-    lo, hi = grid.bounds()
-    near, far, hit = ray_aabb(o, d, lo, hi)
-    rays = torch.nonzero(hit & (far > near)).flatten()
-    u = (torch.arange(n_samples, dtype=torch.float64) + 0.5) / n_samples
-    t = near[rays, None] + (far - near)[rays, None] * u  # (R', N)
-    delta = ((far - near)[rays] / n_samples)[:, None].expand_as(t)
-    p = o[rays, None] + t[..., None] * d[rays, None]
-    ray_id = rays[:, None].expand_as(t)
-    flat = p.reshape(-1, 3)
-    cand = grid.contains(flat)
-    p_c, ray_c = flat[cand], ray_id.reshape(-1)[cand]
-    t_c, delta_c = t.reshape(-1)[cand], delta.reshape(-1)[cand]
-    d_c = d[ray_c]
-    res = to_canonical(p_c, d_c, index, deformed, canonical, threshold=threshold) if deform \
-        else None
-    if res is None:  # static: exact distance only, world coordinates
-        dist = torch.from_numpy(index.query(p_c.numpy(), max_distance=threshold).distance)
-        keep = dist <= threshold
-        pts, dirs = p_c[keep], d_c[keep]
-        steps = dirs
-    else:
-        keep, pts, dirs = res.keep, res.points, res.directions
-        tri = res.triangle[keep]
-        local = deformed.affine_inv[tri].to(d_c) @ d_c[keep][..., None]
-        steps = (canonical.affine[tri].to(d_c) @ local)[..., 0]
-    return FrameSamples(pts.float(), dirs.float(), steps.float(), ray_c[keep],
-                        delta_c[keep].float(),
-                        t_c[keep].float(), n_rays, n_rays * n_samples, int(cand.sum()))
-
-
-def render_samples(field: AvatarField, points: Tensor, directions: Tensor, ray_indices: Tensor,
-                   deltas: Tensor, t: Tensor, n_rays: int, expression: Tensor | None,
+def render_samples(field: AvatarField, samples: RaySamples, expression: Tensor | None,
                    background: Tensor | float | None = None):
-    r"""Query ``field`` at packed samples and composite them per ray (NeRF eq. 3):
-    :math:`\hat C_r = \sum_{i\in r} T_i\alpha_i\mathbf c_i + T_r\,\mathbf c_{bg}`.
+    r"""Query ``field`` at the kept samples of a batch of rays and composite them per ray
+    (NeRF eq. 3): :math:`\hat C_r = \sum_{i\in r} T_i\alpha_i\mathbf c_i + T_r\,\mathbf c_{bg}`.
 
-    ``expression`` (S, K) per sample, (K,), or None; returns the
-    :class:`~nerf_edu.render.composite.CompositeResult` (rgb (R, 3), opacity (R,), ...).
-    A ray without samples gets the background and opacity 0.
+    ``samples`` a :class:`~nerf_edu.avatar.band.RaySamples`; ``expression`` (R, K) per ray,
+    (K,), or None; returns the :class:`~nerf_edu.render.composite.CompositeResult` (rgb (R, 3),
+    opacity (R,), ...). A ray without samples gets the background and opacity 0.
     """
-    out = field(points, directions, expression)
-    half = 0.5 * deltas
-    return composite_packed(out.sigma, out.rgb, t - half, t + half, ray_indices, n_rays,
-                            background=background)
+    if expression is not None and expression.ndim == 2:
+        expression = expression[samples.ray_indices]
+    out = field(samples.points, samples.directions, expression)
+    return composite_packed(out.sigma, out.rgb, samples.t_starts, samples.t_ends,
+                            samples.ray_indices, samples.n_rays, background=background)

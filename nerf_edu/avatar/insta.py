@@ -42,10 +42,13 @@ from nerf_edu.render.rays import Intrinsics
 
 __all__ = [
     "SPLITS",
+    "InstaFrame",
+    "InstaFrames",
     "InstaSplit",
     "camera_fields",
     "degenerate_triangles",
     "load_insta",
+    "open_insta",
     "read_obj",
     "write_frame_files",
     "write_obj",
@@ -468,7 +471,254 @@ def _read_expression(path: Path, file: Path, field: str, written: str) -> np.nda
     return e
 
 
-def load_insta(
+@dataclass
+class InstaFrame:
+    """One frame of an INSTA split as read from its files: ``image`` (H, W, 3) uint8 straight
+    RGB, ``alpha`` (H, W) uint8 (255 for images without alpha), ``vertices`` (V, 3) float32
+    tracked mesh (metres), ``expression`` (K,) float32, and, when asked for, ``depth``
+    (H, W) float32 metres and ``seg`` (H, W) uint8 labels."""
+
+    image: np.ndarray
+    alpha: np.ndarray
+    vertices: np.ndarray
+    expression: np.ndarray
+    depth: np.ndarray | None = None
+    seg: np.ndarray | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return sum(x.nbytes for x in (self.image, self.alpha, self.vertices, self.expression,
+                                      self.depth, self.seg) if x is not None)
+
+
+class InstaFrames:
+    """A split of an INSTA folder whose per-frame files are read on first use.
+
+    :func:`open_insta` reads and checks what is small — the transforms file, the camera, every
+    frame's ``transform_matrix`` and paths (inside the folder, existing), ``canonical.obj`` —
+    so opening costs the same for 40 frames or 2000. :meth:`frame` reads one frame's image,
+    mesh and expression (checked as :func:`load_insta` checks them, the same one-line
+    :class:`~nerf_edu.data.DatasetError` naming file, field and fix) and keeps it: the images
+    as uint8 and the meshes as float32, nothing derived. :meth:`prefetch` reads frames in
+    background threads, so that a run validates all of its frames early while it trains;
+    :meth:`wait` re-raises the first error a background read met.
+
+    ``c2w`` (N, 4, 4), ``frame_ids`` (N,), ``triangles`` (F, 3), ``canonical`` (V, 3) float64
+    and ``intrinsics`` are attributes; frames are in INSTA's order (by ``mesh_path``).
+    """
+
+    def __init__(self, root: Path, split: str, intrinsics: Intrinsics,
+                 entries: list[tuple[Path, int, dict, dict[str, Path]]], c2w: np.ndarray,
+                 canonical: np.ndarray, triangles: np.ndarray, *, n_expressions: int,
+                 depth_scale: float, load_depth: bool, load_seg: bool) -> None:
+        import threading
+
+        self.root, self.split, self.intrinsics = root, split, intrinsics
+        self._entries = entries
+        self.c2w, self.canonical, self.triangles = c2w, canonical, triangles
+        self.frame_ids = np.asarray([_frame_number(e, i) for _, i, e, _ in entries])
+        self.n_expressions, self.depth_scale = n_expressions, depth_scale
+        self.load_depth, self.load_seg = load_depth, load_seg
+        self._frames: dict[int, InstaFrame] = {}
+        self._lock = threading.Lock()
+        self._loading: dict[int, threading.Event] = {}
+        self._first_exp: tuple[str, str, int] | None = None
+        self._pool = None
+        self._futures: list = []
+        self.read_seconds = 0.0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __repr__(self) -> str:
+        return (f"InstaFrames({self.root}, split={self.split!r}, {len(self)} frames, "
+                f"{len(self._frames)} read)")
+
+    @property
+    def n_read(self) -> int:
+        return len(self._frames)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the frames read so far."""
+        with self._lock:
+            return sum(f.nbytes for f in self._frames.values())
+
+    def frame(self, j: int) -> InstaFrame:
+        """Frame ``j`` (0 .. N-1, INSTA's order), read and checked on first use."""
+        j = int(j)
+        if not 0 <= j < len(self):
+            raise IndexError(f"frame {j} out of range for {len(self)} frames")
+        while True:
+            with self._lock:
+                if j in self._frames:
+                    return self._frames[j]
+                event = self._loading.get(j)
+                if event is None:
+                    import threading
+
+                    event = self._loading[j] = threading.Event()
+                    mine = True
+                else:
+                    mine = False
+            if not mine:  # another thread is reading it: wait, then look again
+                event.wait()
+                continue
+            try:
+                import time
+
+                t0 = time.perf_counter()
+                frame = self._read(j)
+                with self._lock:
+                    self._frames[j] = frame
+                    self.read_seconds += time.perf_counter() - t0
+                return frame
+            finally:
+                with self._lock:
+                    self._loading.pop(j, None)
+                event.set()
+
+    def prefetch(self, indices=None, workers: int = 1) -> None:
+        """Read ``indices`` (default: all frames) in ``workers`` background threads."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        if workers <= 0:
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(workers, thread_name_prefix=f"insta-{self.split}")
+        order = range(len(self)) if indices is None else indices
+        self._futures.extend(self._pool.submit(self.frame, j) for j in order)
+
+    def check(self) -> None:
+        """Re-raise the first error a finished background read met (returns at once)."""
+        for fut in self._futures:
+            if fut.done() and not fut.cancelled() and fut.exception() is not None:
+                raise fut.exception()
+
+    def wait(self) -> None:
+        """Wait for every background read; re-raise the first error."""
+        for fut in self._futures:
+            fut.result()
+
+    def close(self) -> None:
+        """Stop background reads that have not started (the frames read are kept)."""
+        if self._pool is not None:
+            for fut in self._futures:
+                fut.cancel()
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._futures = []
+
+    def subset(self, indices, split: str | None = None,
+               canonical: np.ndarray | None = None) -> InstaFrames:
+        """Frames ``indices`` of this split (and of nothing else) as a new, unread
+        :class:`InstaFrames` (``split`` renames it; ``canonical`` replaces its canonical
+        mesh, e.g. by the avatar's when another sequence drives it)."""
+        idx = [int(j) for j in indices]
+        return InstaFrames(self.root, split or self.split, self.intrinsics,
+                           [self._entries[j] for j in idx], self.c2w[idx],
+                           self.canonical if canonical is None else canonical, self.triangles,
+                           n_expressions=self.n_expressions, depth_scale=self.depth_scale,
+                           load_depth=self.load_depth, load_seg=self.load_seg)
+
+    @classmethod
+    def concat(cls, parts: list[InstaFrames], split: str) -> InstaFrames:
+        """Every frame of ``parts`` (splits of one folder) once, in frame order (a val split
+        may repeat test frames)."""
+        first = parts[0]
+        entries = [e for p in parts for e in p._entries]
+        ids = np.concatenate([p.frame_ids for p in parts])
+        _, order = np.unique(ids, return_index=True)
+        c2w = np.concatenate([p.c2w for p in parts])
+        return cls(first.root, split, first.intrinsics, [entries[k] for k in order], c2w[order],
+                   first.canonical, first.triangles, n_expressions=first.n_expressions,
+                   depth_scale=first.depth_scale, load_depth=first.load_depth,
+                   load_seg=first.load_seg)
+
+    def expressions(self, indices) -> np.ndarray:
+        """(len(indices), K) float32 expressions of frames ``indices`` (read on use)."""
+        return np.stack([self.frame(j).expression for j in indices])
+
+    def _read(self, j: int) -> InstaFrame:
+        file, i, entry, path = self._entries[j]
+        field, intrinsics = f"frames[{i}]", self.intrinsics
+        img = _read_frame_image(path["file_path"], file, f"{field}.file_path",
+                                entry["file_path"])
+        if img.shape[:2] != (intrinsics.h, intrinsics.w):
+            raise DatasetError(f"{where(file, f'{field}.file_path')}: '{entry['file_path']}' is "
+                               f"{img.shape[1]}x{img.shape[0]} but w x h is {intrinsics.w}x"
+                               f"{intrinsics.h}; resize the image or fix w/h")
+        image = np.ascontiguousarray(img[..., :3])
+        alpha = (np.ascontiguousarray(img[..., 3]) if img.shape[2] == 4
+                 else np.full(img.shape[:2], 255, np.uint8))
+        mesh = _existing(path["mesh_path"], file, f"{field}.mesh_path", entry["mesh_path"])
+        v, t = read_obj(mesh)
+        if v.shape != self.canonical.shape or t.shape != self.triangles.shape or \
+                not np.array_equal(t, self.triangles):
+            raise DatasetError(f"{where(file, f'{field}.mesh_path')}: '{entry['mesh_path']}' has "
+                               f"{len(v)} vertices / {len(t)} triangles, canonical.obj has "
+                               f"{len(self.canonical)} / {len(self.triangles)} (or other "
+                               f"faces): tracked meshes must share the canonical topology; "
+                               f"write it with canonical.obj's vertices and faces")
+        _check_triangles(mesh, v, t, f"re-track this frame or remove it from {file.name} "
+                                     f"({field})")
+        e = _read_expression(path["exp_path"], file, f"{field}.exp_path", entry["exp_path"])
+        bad = np.flatnonzero(~np.isfinite(e))
+        if len(bad):
+            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}': "
+                               f"coefficient {bad[0] + 1} is {e[bad[0]]}; write finite numbers")
+        if len(e) < self.n_expressions:
+            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
+                               f"{len(e)} finite coefficients, {self.n_expressions} are needed; "
+                               f"write at least {self.n_expressions} (INSTA uses the first "
+                               f"{self.n_expressions})")
+        with self._lock:
+            if self._first_exp is None:
+                self._first_exp = (field, entry["exp_path"], len(e))
+            first = self._first_exp
+        if len(e) != first[2]:
+            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
+                               f"{len(e)} coefficients but {first[0]} ('{first[1]}') "
+                               f"has {first[2]}; write the same number for every frame")
+        depth = seg = None
+        if self.load_depth and "depth_path" in entry:
+            d = _read_png(path["depth_path"], file, f"{field}.depth_path", entry["depth_path"])
+            if d.shape != (intrinsics.h, intrinsics.w) or not np.issubdtype(d.dtype, np.integer):
+                raise DatasetError(f"{where(file, f'{field}.depth_path')}: "
+                                   f"'{entry['depth_path']}' has shape {d.shape} {d.dtype}; "
+                                   f"write a {intrinsics.w}x{intrinsics.h} uint16 PNG")
+            depth = d.astype(np.float32) * self.depth_scale
+        if self.load_seg and "seg_mask_path" in entry:
+            s = _read_png(path["seg_mask_path"], file, f"{field}.seg_mask_path",
+                          entry["seg_mask_path"])
+            if s.shape[:2] != (intrinsics.h, intrinsics.w):
+                raise DatasetError(f"{where(file, f'{field}.seg_mask_path')}: "
+                                   f"'{entry['seg_mask_path']}' is {s.shape[1]}x{s.shape[0]} "
+                                   f"but w x h is {intrinsics.w}x{intrinsics.h}; resize the "
+                                   f"mask")
+            seg = (s[..., 0] if s.ndim == 3 else s).astype(np.uint8)
+        return InstaFrame(image, alpha, v.astype(np.float32),
+                          e[: self.n_expressions].astype(np.float32), depth, seg)
+
+    def load_all(self) -> InstaSplit:
+        """Every frame, read now, stacked into an :class:`InstaSplit` (float images)."""
+        frames = [self.frame(j) for j in range(len(self))]
+        n = len(frames)
+        return InstaSplit(
+            root=self.root, split=self.split, intrinsics=self.intrinsics, c2w=self.c2w,
+            images=np.stack([f.image for f in frames]).astype(np.float32) / 255.0,
+            alpha=np.stack([f.alpha for f in frames]).astype(np.float32) / 255.0,
+            vertices=np.stack([f.vertices for f in frames]).astype(np.float64),
+            triangles=self.triangles, canonical=self.canonical,
+            expressions=np.stack([f.expression for f in frames]),
+            depth=(np.stack([f.depth for f in frames])
+                   if all(f.depth is not None for f in frames) and n else None),
+            seg=(np.stack([f.seg for f in frames])
+                 if all(f.seg is not None for f in frames) and n else None),
+            frame_ids=self.frame_ids)
+
+
+def open_insta(
     root: str | os.PathLike,
     split: str = "train",
     *,
@@ -476,16 +726,9 @@ def load_insta(
     load_depth: bool = True,
     load_seg: bool = True,
     allow_outside: bool = False,
-) -> InstaSplit:
-    """Read split ``split`` of the INSTA folder ``root`` (see the module docstring).
-
-    Images must be ``h``×``w``, 8-bit RGBA or RGB (alpha 1), grey or grey + alpha (read as RGB
-    / RGBA); each tracked mesh must have the topology of ``canonical.obj`` and no zero-area
-    triangle; every expression file of the split the same number of coefficients, at least
-    ``n_expressions`` (the first ``n_expressions`` are used), all finite. ``depth_path`` and
-    ``seg_mask_path`` are optional. Every path a frame lists must lead inside ``root`` (no
-    ``..``, absolute path or symbolic link out of it) unless ``allow_outside``.
-    """
+) -> InstaFrames:
+    """Open split ``split`` of the INSTA folder ``root`` for reading frame by frame (see
+    :class:`InstaFrames`; what is checked at once and what on each frame's first read)."""
     root = Path(root)
     if split not in SPLITS:
         raise ValueError(f"load_insta: 'split' must be one of {SPLITS}, got {split!r}")
@@ -521,76 +764,42 @@ def load_insta(
                      "remove those faces from canonical.obj and from every tracked mesh")
     paths = [_frame_paths(root, entry, file, f"frames[{i}]", allow_outside)
              for i, entry in enumerate(frames)]
-
     order = sorted(range(len(frames)), key=lambda i: (_frame_number(frames[i], i), i))
-    c2w, images, alpha, verts, exps, depths, segs, ids = [], [], [], [], [], [], [], []
-    first_exp = None  # (field, file, count) of the first expression file read
-    for i in order:
-        entry, path = frames[i], paths[i]
-        field = f"frames[{i}]"
+    c2w = []
+    for i in order:  # the small per-frame checks, at once: matrices, files that must exist
+        entry, path, field = frames[i], paths[i], f"frames[{i}]"
         c2w.append(_matrix(entry["transform_matrix"], file, f"{field}.transform_matrix"))
-        img = _read_frame_image(path["file_path"], file, f"{field}.file_path",
-                                entry["file_path"])
-        if img.shape[:2] != (intrinsics.h, intrinsics.w):
-            raise DatasetError(f"{where(file, f'{field}.file_path')}: '{entry['file_path']}' is "
-                               f"{img.shape[1]}x{img.shape[0]} but w x h is {intrinsics.w}x"
-                               f"{intrinsics.h}; resize the image or fix w/h")
-        rgba = img.astype(np.float32) / 255.0
-        images.append(rgba[..., :3])
-        alpha.append(rgba[..., 3] if img.shape[2] == 4 else np.ones(img.shape[:2], np.float32))
-        mesh = _existing(path["mesh_path"], file, f"{field}.mesh_path", entry["mesh_path"])
-        v, t = read_obj(mesh)
-        if v.shape != canonical.shape or t.shape != triangles.shape or not np.array_equal(
-                t, triangles):
-            raise DatasetError(f"{where(file, f'{field}.mesh_path')}: '{entry['mesh_path']}' has "
-                               f"{len(v)} vertices / {len(t)} triangles, canonical.obj has "
-                               f"{len(canonical)} / {len(triangles)} (or other faces): "
-                               f"tracked meshes must share the canonical topology; write it "
-                               f"with canonical.obj's vertices and faces")
-        _check_triangles(mesh, v, t, f"re-track this frame or remove it from {file.name} "
-                                     f"({field})")
-        verts.append(v)
-        e = _read_expression(path["exp_path"], file, f"{field}.exp_path", entry["exp_path"])
-        bad = np.flatnonzero(~np.isfinite(e))
-        if len(bad):
-            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}': "
-                               f"coefficient {bad[0] + 1} is {e[bad[0]]}; write finite numbers")
-        if len(e) < n_expressions:
-            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
-                               f"{len(e)} finite coefficients, {n_expressions} are needed; "
-                               f"write at least {n_expressions} (INSTA uses the first "
-                               f"{n_expressions})")
-        if first_exp is None:
-            first_exp = (field, entry["exp_path"], len(e))
-        elif len(e) != first_exp[2]:
-            raise DatasetError(f"{where(file, f'{field}.exp_path')}: '{entry['exp_path']}' has "
-                               f"{len(e)} coefficients but {first_exp[0]} ('{first_exp[1]}') "
-                               f"has {first_exp[2]}; write the same number for every frame")
-        exps.append(e[:n_expressions])
+        for key in _FRAME_KEYS:
+            if key != "transform_matrix":
+                _existing(path[key], file, f"{field}.{key}", entry[key])
         if load_depth and "depth_path" in entry:
-            d = _read_png(path["depth_path"], file, f"{field}.depth_path", entry["depth_path"])
-            if d.shape != (intrinsics.h, intrinsics.w) or not np.issubdtype(d.dtype, np.integer):
-                raise DatasetError(f"{where(file, f'{field}.depth_path')}: "
-                                   f"'{entry['depth_path']}' has shape {d.shape} {d.dtype}; "
-                                   f"write a {intrinsics.w}x{intrinsics.h} uint16 PNG")
-            depths.append(d.astype(np.float32) * depth_scale)
+            _existing(path["depth_path"], file, f"{field}.depth_path", entry["depth_path"])
         if load_seg and "seg_mask_path" in entry:
-            s = _read_png(path["seg_mask_path"], file, f"{field}.seg_mask_path",
-                          entry["seg_mask_path"])
-            if s.shape[:2] != (intrinsics.h, intrinsics.w):
-                raise DatasetError(f"{where(file, f'{field}.seg_mask_path')}: "
-                                   f"'{entry['seg_mask_path']}' is {s.shape[1]}x{s.shape[0]} "
-                                   f"but w x h is {intrinsics.w}x{intrinsics.h}; resize the "
-                                   f"mask")
-            segs.append((s[..., 0] if s.ndim == 3 else s).astype(np.uint8))
-        ids.append(_frame_number(entry, i))
-    n = len(order)
-    return InstaSplit(
-        root=root, split=split, intrinsics=intrinsics, c2w=np.stack(c2w),
-        images=np.stack(images), alpha=np.stack(alpha), vertices=np.stack(verts),
-        triangles=triangles, canonical=canonical,
-        expressions=np.stack(exps).astype(np.float32),
-        depth=np.stack(depths) if len(depths) == n else None,
-        seg=np.stack(segs) if len(segs) == n else None,
-        frame_ids=np.asarray(ids),
-    )
+            _existing(path["seg_mask_path"], file, f"{field}.seg_mask_path",
+                      entry["seg_mask_path"])
+    return InstaFrames(root, split, intrinsics, [(file, i, frames[i], paths[i]) for i in order],
+                       np.stack(c2w), canonical, triangles, n_expressions=n_expressions,
+                       depth_scale=depth_scale, load_depth=load_depth, load_seg=load_seg)
+
+
+def load_insta(
+    root: str | os.PathLike,
+    split: str = "train",
+    *,
+    n_expressions: int = N_EXPRESSIONS,
+    load_depth: bool = True,
+    load_seg: bool = True,
+    allow_outside: bool = False,
+) -> InstaSplit:
+    """Read split ``split`` of the INSTA folder ``root`` (see the module docstring), every
+    frame now (:func:`open_insta` reads them on use instead).
+
+    Images must be ``h``×``w``, 8-bit RGBA or RGB (alpha 1), grey or grey + alpha (read as RGB
+    / RGBA); each tracked mesh must have the topology of ``canonical.obj`` and no zero-area
+    triangle; every expression file of the split the same number of coefficients, at least
+    ``n_expressions`` (the first ``n_expressions`` are used), all finite. ``depth_path`` and
+    ``seg_mask_path`` are optional. Every path a frame lists must lead inside ``root`` (no
+    ``..``, absolute path or symbolic link out of it) unless ``allow_outside``.
+    """
+    return open_insta(root, split, n_expressions=n_expressions, load_depth=load_depth,
+                      load_seg=load_seg, allow_outside=allow_outside).load_all()

@@ -34,6 +34,7 @@ __all__ = [
     "MeshSequenceIndex",
     "NearestResult",
     "NearestTriangle",
+    "check_mesh_arrays",
     "closest_point_on_triangle",
     "nearest_triangle_brute",
 ]
@@ -140,6 +141,22 @@ def nearest_triangle_brute(
     return NearestResult(out_t, out_d, out_q, out_b)
 
 
+def check_mesh_arrays(name: str, vertices, triangles) -> tuple[np.ndarray, np.ndarray]:
+    """``vertices`` (V, 3) as C-contiguous float64 and ``triangles`` (F, 3) as int64, checked:
+    F > 0, indices in range, finite coordinates; a ValueError names ``name`` and the fix."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    t = np.ascontiguousarray(triangles, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{name}: 'vertices' must be (V, 3), got {v.shape}")
+    if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
+        raise ValueError(f"{name}: 'triangles' must be (F, 3) with F > 0, got {t.shape}")
+    if t.min() < 0 or t.max() >= len(v):
+        raise ValueError(f"{name}: 'triangles' index vertices out of range [0, {len(v)})")
+    if not np.isfinite(v).all():
+        raise ValueError(f"{name}: 'vertices' contain NaN or inf; give finite coordinates")
+    return v, t
+
+
 class NearestTriangle:
     """Exact nearest-triangle queries on one mesh through cKDTrees over triangle centroids
     (see the module docstring for the bound that makes it exact).
@@ -163,20 +180,8 @@ class NearestTriangle:
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, *, k: int = 16) -> None:
         from scipy.spatial import cKDTree
 
-        self.vertices = np.asarray(vertices, dtype=np.float64)
-        self.triangles = np.asarray(triangles, dtype=np.int64)
-        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
-            raise ValueError(f"NearestTriangle: 'vertices' must be (V, 3), got "
-                             f"{self.vertices.shape}")
-        if self.triangles.ndim != 2 or self.triangles.shape[1] != 3 or len(self.triangles) == 0:
-            raise ValueError(f"NearestTriangle: 'triangles' must be (F, 3) with F > 0, got "
-                             f"{self.triangles.shape}")
-        if self.triangles.min() < 0 or self.triangles.max() >= len(self.vertices):
-            raise ValueError("NearestTriangle: 'triangles' index vertices out of range "
-                             f"[0, {len(self.vertices)})")
-        if not np.isfinite(self.vertices).all():
-            raise ValueError("NearestTriangle: 'vertices' contain NaN or inf; give finite "
-                             "coordinates")
+        self.vertices, self.triangles = check_mesh_arrays("NearestTriangle", vertices,
+                                                          triangles)
         self.corners = self.vertices[self.triangles]  # (F, 3, 3)
         self.centroids = self.corners.mean(1)
         radius = np.linalg.norm(self.corners - self.centroids[:, None], axis=-1).max(1)

@@ -1,8 +1,11 @@
-"""Chapter 7 benchmark: nearest-triangle queries per second (cKDTree + exact test vs brute
-force vs trimesh), ground-truth frame generation time, the fraction of ray samples that
-the 2.5 cm mesh-distance threshold drops, and the avatar trainer: held-out PSNR/SSIM against
-CPU training time for the deformed avatar (expression fed to the mouth region, everywhere,
-nowhere) and a static NeRF on the same frames (:func:`run_training`).
+"""Chapter 7 benchmark: nearest-triangle queries per second (brute force vs the exact kd-tree
+reference vs libigl's BVH vs trimesh, and NVIDIA Warp's BVH where installed), ground-truth
+frame generation time, the fraction of ray samples that the 2.5 cm mesh-distance threshold
+drops (:func:`run_nearest`); the avatar trainer's cost against the size of the sequence — time
+to the first step, training samples/s, peak resident memory, queries/s — at 64², 128², 256²
+and 40, 120, 300 frames, each in a fresh process (:func:`run_scale`); and held-out PSNR/SSIM
+against CPU training time for the deformed avatar (expression fed to the mouth region,
+everywhere, nowhere) and a static NeRF on the same frames (:func:`run_training`).
 
 Speeds are reported as ratios measured in one run (``speedup`` = brute seconds / method
 seconds on the same points). ``error`` is the largest distance difference from brute force
@@ -11,12 +14,17 @@ seconds on the same points). ``error`` is the largest distance difference from b
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from nerf_edu.instrument import Report, Stopwatch, measure, record
 
 COLUMNS = ["method", "mesh", "triangles", "queries", "seconds", "queries_per_s", "speedup",
            "error", "samples", "dropped", "step", "psnr", "ssim"]
+SCALE_COLUMNS = ["method", "size", "frames", "first_step_seconds", "startup_seconds",
+                 "samples_per_second", "seconds_per_step", "peak_rss_mb", "base_rss_mb",
+                 "queries_per_s", "eval_seconds_per_frame"]
 TRAIN_COLUMNS = ["method", "scene", "step", "seconds", "psnr", "ssim", "samples_per_second",
                  "dropped_fraction", "params"]
 
@@ -49,18 +57,29 @@ def _meshes(fast: bool):
 
 
 def run(fast: bool = False) -> Report:
-    """Everything the chapter measures: :func:`run_nearest` then :func:`run_training` (the
-    deformed avatar with mouth conditioning and the static NeRF)."""
+    """Everything the chapter measures: :func:`run_nearest`, :func:`run_scale`, then
+    :func:`run_training` (the deformed avatar with mouth conditioning and the static NeRF)."""
     report = run_nearest(fast)
+    report.extend(run_scale(fast).records)
     report.extend(run_training(fast, variants=VARIANTS[:1] + VARIANTS[-1:]).records)
     return report
 
 
+def _has_warp() -> bool:
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def run_nearest(fast: bool = False) -> Report:
-    """Nearest-triangle queries/s (kd-tree + exact vs brute force vs trimesh), ground-truth
-    frame time, and the fraction of samples the mesh distance drops."""
+    """Nearest-triangle queries/s and error against brute force — the kd-tree reference, the
+    libigl BVH the trainer uses, Warp's BVH (where installed), trimesh — with each index's
+    build time; ground-truth frame time; the fraction of samples the mesh distance drops."""
     import trimesh
 
+    from nerf_edu.avatar.bvh import MeshBVH, WarpMeshBVH
     from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M, drop_far_samples
     from nerf_edu.avatar.nearest import NearestTriangle, nearest_triangle_brute
 
@@ -70,28 +89,40 @@ def run_nearest(fast: bool = False) -> Report:
     for name, v, f in _meshes(fast):
         scale = float(np.linalg.norm(v.max(0) - v.min(0)))
         pts = v[rng.integers(0, len(v), n)] + rng.normal(scale=0.03 * scale, size=(n, 3))
-        with Stopwatch() as sw_build:
-            index = NearestTriangle(v, f)
-        t_tree = measure(index.query, pts, repeats=3 if fast else 5)
+        common = {"mesh": name, "triangles": len(f), "queries": n}
         n_brute = min(n, 300 if fast else 1000)
         t_brute = measure(nearest_triangle_brute, pts[:n_brute], v, f, repeats=1, warmup=0)
         brute_per_q = t_brute.min / n_brute
         ref = t_brute.value
-        err = float(np.abs(t_tree.value.distance[:n_brute] - ref.distance).max())
-        mesh = trimesh.Trimesh(v, f, process=False)
-        t_tm = measure(trimesh.proximity.closest_point, mesh, pts, repeats=1, warmup=1)
-        err_tm = float(np.abs(t_tm.value[1][:n_brute] - ref.distance).max())
-        common = {"mesh": name, "triangles": len(f), "queries": n}
-        report.add(record("kdtree+exact", seconds=t_tree.min, error=err,
-                          queries_per_s=n / t_tree.min, speedup=brute_per_q * n / t_tree.min,
-                          build_seconds=sw_build.seconds, tests_per_query=index.last_tests / n,
-                          **common))
         report.add(record("brute force", seconds=brute_per_q * n, error=0.0,
                           queries_per_s=1 / brute_per_q, speedup=1.0, measured_queries=n_brute,
                           **common))
-        report.add(record("trimesh.proximity", seconds=t_tm.min, error=err_tm,
-                          queries_per_s=n / t_tm.min, speedup=brute_per_q * n / t_tm.min,
-                          **common))
+
+        def add(method, build, query, extra, pts=pts, ref=ref, n_brute=n_brute,
+                brute_per_q=brute_per_q, common=common):
+            with Stopwatch() as sw:
+                index = build()
+            t = measure(query(index), pts, repeats=3 if fast else 5)
+            dist = t.value.distance if hasattr(t.value, "distance") else t.value[1]
+            report.add(record(method, seconds=t.min, build_seconds=sw.seconds,
+                              error=float(np.abs(dist[:n_brute] - ref.distance).max()),
+                              queries_per_s=len(pts) / t.min,
+                              speedup=brute_per_q * len(pts) / t.min, **extra(index),
+                              **common))
+
+        add("kdtree+exact", lambda v=v, f=f: NearestTriangle(v, f), lambda ix: ix.query,
+            lambda ix: {"tests_per_query": ix.last_tests / n})
+        add("bvh (libigl AABB)", lambda v=v, f=f: MeshBVH(v, f), lambda ix: ix.query,
+            lambda ix: {"build_mb": ix.nbytes / 2**20})
+        if _has_warp():
+            def warp_query(ix, pts=pts):
+                ix.query(pts[:10])  # Warp compiles its kernel on first use
+                return ix.query
+            add("bvh (Warp, float32)", lambda v=v, f=f: WarpMeshBVH(v, f, device="cpu"),
+                warp_query, lambda ix: {})
+        mesh = trimesh.Trimesh(v, f, process=False)
+        add("trimesh.proximity", lambda mesh=mesh: mesh,
+            lambda m: (lambda p: trimesh.proximity.closest_point(m, p)), lambda ix: {})
     # Ground truth frames and the mesh-distance skip along real camera rays.
     from nerf_edu.avatar.groundtruth import camera_rays, render_mesh
     from nerf_edu.avatar.head import make_head
@@ -120,6 +151,135 @@ def run_nearest(fast: bool = False) -> Report:
     report.notes.append("speedup = brute-force seconds per query / method seconds per query, "
                         "same points, same run; error = max |distance − brute| in mesh units")
     return report
+
+
+#: Sequence sizes of :func:`run_scale`: (pixels, frames) grids, full and fast.
+SCALE_SIZES, SCALE_FRAMES = (64, 128, 256), (40, 120, 300)
+FAST_SIZES, FAST_FRAMES = (32, 48), (10, 30)
+
+
+def scale_sequence(size: int, frames: int, n_test: int = 4) -> Path:
+    """The built-in head sequence that :func:`run_scale` measures: ``frames`` frames at
+    ``size``² px, the last ``n_test`` the test split, rendered once without supersampling
+    (the cost of training on it does not depend on how its images were made) and cached."""
+    from nerf_edu.avatar.scene import ensure_head_scene
+
+    return Path(ensure_head_scene(size, frames, n_test=n_test, n_val=1, supersample=1))
+
+
+def _scale_child(root: str, steps: int, options: dict, queue) -> None:
+    """In a fresh process: train ``steps`` steps with the default config on ``root`` and
+    report the clock at the first step, the rates and the peak resident memory."""
+    import resource
+    import time
+
+    from nerf_edu.avatar.config import AvatarConfig
+    from nerf_edu.avatar.train import train_avatar
+
+    try:
+        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        cfg = AvatarConfig(data=root, steps=steps, eval_every=steps, **options)
+        called = time.time()
+        result = train_avatar(cfg, show_progress=False)
+        stats, final = result.data.train.stats, result.final
+        queue.put({"first_step_at": called + result.first_step_seconds,
+                   "startup_seconds": result.first_step_seconds,
+                   "train_seconds": result.train_seconds,
+                   "samples_per_second": final["samples_per_second"],
+                   "kept": stats["kept"], "queries": stats["queries"],
+                   "queries_per_s": stats["candidates"] / max(stats["march_seconds"], 1e-9),
+                   "geometry_seconds": stats["geometry_seconds"],
+                   "geometry_builds": stats["geometry_builds"],
+                   "frames_read": result.data.train.frames.n_read,
+                   "eval_seconds_per_frame": final["eval_seconds"] / final["frames"],
+                   "psnr": final["psnr"], "base_rss_mb": base,
+                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+    except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises
+        queue.put({"error": f"{type(err).__name__}: {err}"})
+
+
+def measure_sequence(root: str | Path, steps: int, timeout: float = 1800.0,
+                     **options) -> dict:
+    """Train ``steps`` steps on the INSTA folder ``root`` in a fresh process (so that peak
+    memory is this run's alone) and return what :func:`_scale_child` measured, with
+    ``first_step_seconds`` counted from the process's start (interpreter and imports
+    included)."""
+    import multiprocessing
+    import time
+
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    started = time.time()
+    proc = ctx.Process(target=_scale_child, args=(str(root), steps, options, queue))
+    proc.start()
+    try:
+        out = queue.get(timeout=timeout)
+    finally:
+        proc.join(timeout=60)
+        if proc.is_alive():
+            proc.kill()
+    if "error" in out:
+        raise RuntimeError(f"measure_sequence({root}): {out['error']}")
+    out["first_step_seconds"] = out.pop("first_step_at") - started
+    out["seconds_per_step"] = out["train_seconds"] / steps
+    return out
+
+
+def run_scale(fast: bool = False, *, sizes=None, frames=None, steps: int | None = None,
+              **options) -> Report:
+    """Cost against the size of the sequence: for each image size and number of frames, a
+    fresh process trains ``steps`` steps (default 30; fast 5) with the default config and
+    reports the seconds to its first step (from the process's start, and from the call of
+    the trainer), training samples/s, seconds per step, peak and start-up resident memory,
+    and the nearest-triangle queries/s of the marching.
+
+    Nothing is prepared per frame before the first step, so the time to the first step and
+    the memory do not grow with the number of frames; the frames a run has read stay in
+    memory as uint8 images and float32 meshes, their trees and voxel bands in a bounded cache.
+    """
+    sizes = sizes or (FAST_SIZES if fast else SCALE_SIZES)
+    frames = frames or (FAST_FRAMES if fast else SCALE_FRAMES)
+    steps = steps or (5 if fast else 30)
+    report = Report("avatar-scale")
+    for size in sizes:
+        for n in frames:
+            root = scale_sequence(size, n)
+            out = measure_sequence(root, steps, **options)
+            report.add(record("avatar trainer", seconds=out["train_seconds"], size=size,
+                              frames=n, steps=steps, **{k: v for k, v in out.items()
+                                                          if k != "train_seconds"}))
+    report.notes.append("first_step_seconds: from the start of a fresh process (interpreter "
+                        "and imports included) to the first training step; startup_seconds: "
+                        "from the call of train_avatar; peak_rss_mb: the process's peak "
+                        "resident memory (base_rss_mb: after imports)")
+    return report
+
+
+def plot_scale(report: Report, path=None):
+    """Time to the first step, training samples/s and peak memory against the number of
+    frames, one line per image size."""
+    import matplotlib.pyplot as plt
+
+    recs = [r for r in report.records if "first_step_seconds" in r and "frames" in r]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for size in sorted({r["size"] for r in recs}):
+        rs = sorted((r for r in recs if r["size"] == size), key=lambda r: r["frames"])
+        x = [r["frames"] for r in rs]
+        axes[0].plot(x, [r["first_step_seconds"] for r in rs], "o-", label=f"{size}² px")
+        axes[1].plot(x, [r["samples_per_second"] for r in rs], "o-", label=f"{size}² px")
+        axes[2].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=f"{size}² px")
+    for ax, label in zip(axes, ("time to the first step [s]", "training samples per second "
+                                "[1/s]", "peak resident memory [MiB]"), strict=True):
+        ax.set_xlabel("frames in the sequence [count]")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Avatar trainer: cost against the size of the sequence (fresh process each)")
+    fig.tight_layout()
+    if path:
+        fig.savefig(path, dpi=120)
+    return fig
 
 
 def run_training(fast: bool = False, *, variants=VARIANTS, data: str | None = None,
@@ -187,11 +347,15 @@ def plot_training(report: Report, path=None, title: str | None = None):
 def plot(report: Report, path):
     import matplotlib.pyplot as plt
 
-    if any("psnr" in r for r in report.records) and path:
-        from pathlib import Path
-
+    if path:
         p = Path(path)
-        plot_training(report, p.with_name(p.stem + "_training" + p.suffix))
+        if any(r.get("method") not in ("avatar trainer",) and "psnr" in r
+               for r in report.records):
+            plot_training(Report("avatar-train", [r for r in report.records
+                                                  if r.get("method") != "avatar trainer"]),
+                          p.with_name(p.stem + "_training" + p.suffix))
+        if any(r.get("method") == "avatar trainer" for r in report.records):
+            plot_scale(report, p.with_name(p.stem + "_scale" + p.suffix))
         plt.close("all")
     recs = [r for r in report.records if "queries_per_s" in r]
     meshes = list(dict.fromkeys(r["mesh"] for r in recs))

@@ -45,7 +45,7 @@ from nerf_edu.train.checkpoint import CheckpointError, latest_checkpoint, load_c
 
 __all__ = ["StepGuard", "is_out_of_memory", "lock_run_dir", "open_run", "prepare_run_dir",
            "read_checkpoint", "read_run_config", "restore", "snapshot", "take_step",
-           "write_png"]
+           "undo_new_run", "write_png"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -138,6 +138,38 @@ def lock_run_dir(run_dir: Path | None, error: type[Exception],
             yield
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def undo_new_run(run_dir: Path | None, errors: tuple[type[BaseException], ...],
+                 enabled: bool = True) -> Iterator[None]:
+    """Leave ``run_dir`` as it was found when one of ``errors`` (bad input met while training,
+    e.g. a damaged frame read on first use) ends a new run before it wrote its first
+    checkpoint: every entry the run created (``config.json``, ``checkpoints/``, ``renders/``,
+    ``.lock``, the folder itself if it was new) is removed; nothing that was there before is
+    touched. Once a checkpoint exists the run folder is kept as it is, so that the run can be
+    resumed after the input is fixed."""
+    import shutil
+
+    if run_dir is None or not enabled:
+        yield
+        return
+    existed = run_dir.is_dir()
+    before = {p.name for p in run_dir.iterdir()} if existed else set()
+    try:
+        yield
+    except errors:
+        if not latest_checkpoint(run_dir / "checkpoints"):
+            for path in run_dir.iterdir() if run_dir.is_dir() else ():
+                if path.name not in before:
+                    if path.is_dir() and not path.is_symlink():
+                        shutil.rmtree(path, ignore_errors=True)
+                    else:
+                        path.unlink(missing_ok=True)
+            if not existed:
+                with contextlib.suppress(OSError):
+                    run_dir.rmdir()
+        raise
 
 
 def write_png(path: Path, image: torch.Tensor) -> None:

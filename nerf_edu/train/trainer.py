@@ -36,6 +36,7 @@ import torch
 from nerf_edu.instrument import Report, Stopwatch, progress, record
 from nerf_edu.train.checkpoint import save_checkpoint
 from nerf_edu.train.config import TrainConfig
+from nerf_edu.train.device import resolve_device
 from nerf_edu.train.metrics import psnr, ssim
 from nerf_edu.train.models import model_spec, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
@@ -97,15 +98,6 @@ class TrainResult:
 # --------------------------------------------------------------------------------------------
 # Pieces
 # --------------------------------------------------------------------------------------------
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    """``auto`` → CUDA when available, else CPU; ``cuda`` without a GPU is an error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainError("device: CUDA was asked for but no GPU is visible; use --device cpu")
-    return torch.device(name)
 
 
 def load_dataset(config: TrainConfig):
