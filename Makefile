@@ -14,12 +14,13 @@ $(BIN)/.installed: pyproject.toml
 	# Without an NVIDIA GPU install the CPU build of torch first, so that the unpinned
 	# dependency in pyproject.toml is already satisfied and no multi-GB CUDA build is pulled.
 	if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
-	    $(BIN)/python -m pip install -q torch; \
+	    $(BIN)/python -m pip install -q torch && \
+	    $(BIN)/python -m pip install -q -e ".[test,book,cuda]"; \
 	else \
-	    $(BIN)/python -m pip install -q torch==2.13.0 || \
-	    $(BIN)/python -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu; \
+	    ( $(BIN)/python -m pip install -q torch==2.13.0 || \
+	      $(BIN)/python -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu ) && \
+	    $(BIN)/python -m pip install -q -e ".[test,book]"; \
 	fi
-	$(BIN)/python -m pip install -q -e ".[test,book]"
 	touch $@
 
 setup: $(BIN)/.installed

@@ -168,3 +168,46 @@ def test_undo_new_run_keeps_a_run_that_has_a_checkpoint(tmp_path):
         (tmp_path / "other").mkdir()
         raise KeyError("not a data error: left alone")
     assert (tmp_path / "other").is_dir()
+
+
+def test_window_of_frames_when_the_cache_holds_fewer_than_the_sequence(trained):
+    """With a cache of ~3 frames' geometry, each step draws from a window of 3 frames that
+    moves on by one frame per step through shuffles of all frames: each frame enters once per
+    epoch, every frame is covered, and a step builds at most one new frame's geometry."""
+    from nerf_edu.avatar.frames import FrameStore
+
+    from nerf_edu.avatar.bvh import MeshBVH
+
+    full = trained.data.train
+    n_v, n_f = len(full.frames.canonical), len(full.frames.triangles)
+    estimate = MeshBVH.bytes_for(n_v, n_f) + 24 * n_v + 2**16  # what window_size assumes
+    assert 0.7 * full.geometry(0).nbytes < estimate < 1.5 * full.geometry(0).nbytes
+    store = FrameStore(full.frames, cache_mb=3.5 * estimate / 2**20, n_samples=8)
+    assert store.window_size() == 3 and full.window(5) == list(range(len(full)))
+    n = len(store)
+    windows = [store.window(s, seed=1) for s in range(2 * n)]
+    assert all(len(w) == 3 for w in windows)
+    entered = [w[0] for w in windows[:n]]  # the frame each step lets go: one epoch
+    assert sorted(entered) == list(range(n))  # one epoch: every frame once
+    assert windows[0] == store.window(0, seed=1) and windows[0] != store.window(0, seed=2)
+    for a, b in zip(windows, windows[1:], strict=False):
+        assert a[1:] == b[:-1]  # moves on by one frame
+    builds = store.stats["geometry_builds"]
+    for s in range(6):
+        for j in store.window(s, seed=1):
+            store.geometry(j)
+    assert store.stats["geometry_builds"] - builds <= 3 + 5
+
+
+def test_variants_share_the_frames_but_march_as_their_model(trained):
+    """The static baseline trained on an avatar run's data marches world points (not the
+    avatar's canonical ones), on the same frames, read once, and the same trees."""
+    cfg = AvatarConfig(**{**SMALL, "model": "static", "expression": "none"}, steps=2,
+                       eval_every=2)
+    static = train_avatar(cfg, data=trained.data, show_progress=False)
+    store = static.data.train
+    assert store is not trained.data.train and not store.deform and trained.data.train.deform
+    assert store.frames is trained.data.train.frames and store._cache is trained.data.train._cache
+    again = train_avatar(AvatarConfig(**SMALL, steps=2, eval_every=2), data=trained.data,
+                         show_progress=False)
+    assert again.data.train is trained.data.train  # same config: the very same stores

@@ -132,9 +132,15 @@ class MeshBVH:
 
     @property
     def nbytes(self) -> int:
-        """Memory held (the tree: about two boxes and two pointers per triangle, plus the mesh
-        arrays), for cache budgets."""
-        return int(self.vertices.nbytes + self.triangles.nbytes + 176 * len(self.triangles))
+        """Memory held, for cache budgets (:meth:`bytes_for`)."""
+        return self.bytes_for(len(self.vertices), len(self.triangles))
+
+    @staticmethod
+    def bytes_for(n_vertices: int, n_triangles: int) -> int:
+        """Memory of the tree of a mesh of this size: about two boxes and two pointers per
+        triangle (176 bytes, measured: 5.1 MB for 28.5 k triangles), plus the float64
+        vertices and int64 triangles it queries."""
+        return int(24 * n_vertices + 24 * n_triangles + 176 * n_triangles)
 
     def squared_distance(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(d² (N,), triangle (N,), closest point (N, 3))`` for points (N, 3) float64."""

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from nerf_edu.avatar.band import BandGrid, RaySamples, march_rays
-from nerf_edu.avatar.bvh import make_bvh
+from nerf_edu.avatar.bvh import MeshBVH, make_bvh
 from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M, triangle_frames
 from nerf_edu.avatar.insta import InstaFrames
 from nerf_edu.render.rays import pixel_rays
@@ -87,12 +87,35 @@ class FrameStore:
         if self.canonical is not None:
             self.canonical = type(self.canonical)(*(x.to(self.device) for x in self.canonical))
         self._cache: OrderedDict[int, FrameGeometry] = OrderedDict()
+        self._window: int | None = None
+        self._shuffles: dict[tuple[int, int], list[int]] = {}
         self._lock = threading.Lock()
         self.stats = {"geometry_builds": 0, "geometry_seconds": 0.0, "march_seconds": 0.0,
                       "rays": 0, "samples": 0, "candidates": 0, "kept": 0, "queries": 0}
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    #: What the cached geometry depends on; the other options only change how rays are marched.
+    GEOMETRY_OPTIONS = ("device", "threshold", "cell", "backend")
+
+    def with_options(self, **options) -> FrameStore:
+        """This store if ``options`` (constructor arguments) are already its own, else a new
+        store on the same frames (nothing read twice) that also shares the cache of trees
+        and bands when the options they depend on (:data:`GEOMETRY_OPTIONS`) are the same —
+        e.g. the static baseline marching the avatar's frames in world space."""
+        mine = {"device": self.device, "deform": self.deform, "threshold": self.threshold,
+                "n_samples": self.n_samples, "cell": self.cell,
+                "cache_mb": self.cache_bytes / 2**20, "backend": self.backend,
+                "occlusion": self.occlusion}
+        if "device" in options:
+            options["device"] = torch.device(options["device"])
+        if all(mine[k] == v for k, v in options.items()):
+            return self
+        store = FrameStore(self.frames, **{**mine, **options})
+        if all(mine[k] == getattr(store, k) for k in self.GEOMETRY_OPTIONS):
+            store._cache, store._lock = self._cache, self._lock
+        return store
 
     @property
     def intrinsics(self):
@@ -181,6 +204,42 @@ class FrameStore:
             sum(p.n_candidates for p in parts))
         return RayBatch(samples, torch.cat(colour), torch.cat(alpha), torch.cat(expr),
                         torch.cat(frame_ids), torch.cat([p.to(self.device) for p in pixels]))
+
+    def window_size(self) -> int:
+        """How many frames' geometry the cache holds (at least one): the size of the window of
+        frames a training step draws from when the sequence is longer (:meth:`window`). Every
+        frame's geometry costs about the same: the tree of a mesh of this size
+        (:meth:`~nerf_edu.avatar.bvh.MeshBVH.bytes_for`), its float64 vertices and a band of
+        at most 64 KiB."""
+        if self._window is None:
+            n_v, n_f = len(self.frames.canonical), len(self.frames.triangles)
+            per_frame = MeshBVH.bytes_for(n_v, n_f) + 24 * n_v + 2**16
+            self._window = max(1, min(len(self), self.cache_bytes // per_frame))
+        return self._window
+
+    def window(self, step: int, seed: int = 0) -> list[int]:
+        """The frames step ``step`` may draw its rays from: all of them when their geometry
+        fits the cache; otherwise :meth:`window_size` consecutive frames of an endless
+        sequence of shuffles of all frames (one per epoch, from ``seed``), moved on by one
+        frame per step — a shuffle buffer. Each frame then enters the window once per epoch
+        of ``len(self)`` steps and stays for ``window_size`` steps, so over an epoch every
+        frame is drawn equally often, while a step builds at most one new frame's tree
+        instead of one per frame it draws. A function of ``step`` alone: nothing to save
+        for a resume."""
+        n, w = len(self), self.window_size()
+        if w >= n:
+            return list(range(n))
+        out = []
+        for pos in range(step, step + w):
+            epoch, r = divmod(pos, n)
+            key = (int(seed), epoch)
+            if key not in self._shuffles:
+                if len(self._shuffles) > 4:
+                    self._shuffles.clear()
+                g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
+                self._shuffles[key] = torch.randperm(n, generator=g).tolist()
+            out.append(self._shuffles[key][r])
+        return out
 
     def random_pixels(self, j: int, n: int, generator: torch.Generator | None = None
                       ) -> Tensor:

@@ -100,6 +100,25 @@ class AvatarData:
         self.train.frames.close()
         self.test.frames.close()
 
+    def matching(self, config: AvatarConfig, device: torch.device | str) -> AvatarData:
+        """This data as ``config`` marches it (its model, samples, threshold, band, nearest
+        index, device): the same frames, each read once, and the same trees and bands where
+        they can be shared — so that the variants of one scene train on one read of it."""
+        kw = store_options(config, device)
+        train, test = self.train.with_options(**kw), self.test.with_options(
+            **{**kw, "cache_mb": min(config.cache_mb, 256.0)})
+        if train is self.train and test is self.test:
+            return self
+        return AvatarData(self.root, train, test, self.open_seconds)
+
+
+def store_options(config: AvatarConfig, device: torch.device | str) -> dict:
+    """The :class:`~nerf_edu.avatar.frames.FrameStore` options of ``config``."""
+    return dict(device=torch.device(device), deform=config.model == "avatar",
+                threshold=config.threshold, n_samples=config.n_samples, cell=config.band_cell,
+                backend=config.nearest, occlusion=config.occlusion,
+                cache_mb=float(config.cache_mb))
+
 
 def open_splits(config: AvatarConfig) -> tuple[Path, InstaFrames, InstaFrames]:
     """The INSTA folder of ``config`` (``data``, or the built-in head generated and cached on
@@ -123,11 +142,9 @@ def load_avatar_data(config: AvatarConfig, device: torch.device | str = "cpu") -
         root, train, test = open_splits(config)
         if config.train_frames is not None and config.train_frames < len(train):
             train = train.subset(range(config.train_frames))
-        kw = dict(device=device, deform=config.model == "avatar", threshold=config.threshold,
-                  n_samples=config.n_samples, cell=config.band_cell, backend=config.nearest,
-                  occlusion=config.occlusion)
-        data = AvatarData(root, FrameStore(train, cache_mb=config.cache_mb, **kw),
-                          FrameStore(test, cache_mb=min(config.cache_mb, 256.0), **kw))
+        kw = store_options(config, device)
+        data = AvatarData(root, FrameStore(train, **kw),
+                          FrameStore(test, **{**kw, "cache_mb": min(config.cache_mb, 256.0)}))
     data.open_seconds = sw.seconds
     return data
 
@@ -289,12 +306,15 @@ def learning_rate(config: AvatarConfig, step: int) -> float:
 
 
 def draw_batch(config: AvatarConfig, store: FrameStore, batch_rays: int,
-               generator: torch.Generator):
-    """The rays of one step: ``frames_per_step`` distinct random training frames, the rays
-    shared among them, pixels uniform in each frame's band rectangle; samples jittered."""
-    n = len(store)
-    k = min(config.frames_per_step, n, batch_rays)
-    frames = torch.randperm(n, generator=generator, device=generator.device)[:k].tolist()
+               generator: torch.Generator, step: int = 0):
+    """The rays of step ``step``: ``frames_per_step`` distinct random frames of the step's
+    window of training frames (all of them when their geometry fits the cache,
+    :meth:`~nerf_edu.avatar.frames.FrameStore.window`), the rays shared among them, pixels
+    uniform in each frame's band rectangle; samples jittered."""
+    window = store.window(step, config.seed)
+    k = min(config.frames_per_step, len(window), batch_rays)
+    pick = torch.randperm(len(window), generator=generator, device=generator.device)[:k]
+    frames = [window[i] for i in pick.tolist()]
     counts = [batch_rays // k + (i < batch_rays % k) for i in range(k)]
     pixels = [store.random_pixels(j, c, generator) for j, c in zip(frames, counts, strict=True)]
     return store.batch(frames, pixels, jitter=config.jitter, generator=generator)
@@ -317,11 +337,10 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     # a damaged or foreign checkpoint stops here, before any frame is read
     state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
                                                       device=device)
-    if data is None:
-        data = load_avatar_data(config, device)
+    data = load_avatar_data(config, device) if data is None else data.matching(config, device)
     train, test = data.train, data.test
-    if run_dir is not None:  # read every frame in the background: bad files show up early
-        train.frames.prefetch(workers=config.workers)
+    train.frames.prefetch(workers=config.workers)  # read every frame meanwhile: bad files
+    # show up early, and a step rarely waits for a file
 
     torch.manual_seed(config.seed)
     field = build_field(config, data).to(device)
@@ -337,9 +356,9 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
         history = [r for r in (Report.from_json(path).records if path.is_file() else [])
                    if r.get("step", 0) <= start]
 
-    def one_step(batch_rays: int):
+    def one_step(batch_rays: int, step: int):
         # rays of a few random frames, their kept samples mapped to the canonical space
-        batch = draw_batch(config, train, batch_rays, generator)
+        batch = draw_batch(config, train, batch_rays, generator, step)
         if config.random_background:
             bg = torch.rand(len(batch.alpha), 3, generator=generator, device=device)
         else:
@@ -357,64 +376,68 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
     checkpoints = None if run_dir is None else run_dir / "checkpoints"
     guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=AvatarError, log=log,
                       lr=config.lr)
+    since = {"samples": 0, "seconds": 0.0}
     first_step, render_paths = None, []
+
+    def evaluate(step: int, final: bool, loss_value: float, n_samples: int) -> None:
+        # test PSNR / SSIM: a few frames during training, all of them (and their renders) at
+        # the end; one metrics record, one log line, a render of the first frame scored
+        nonlocal render_paths
+        renders = (FrameRenders(run_dir / "renders" / "test", "test", test)
+                   if final and run_dir is not None else None)
+        ev = evaluate_avatar(field, test, frames=None if final else config.eval_frames,
+                             show_progress=show_progress and final, on_frame=renders)
+        if renders is not None:
+            render_paths = renders.close()
+        stats = train.stats
+        rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"], ssim=ev["ssim"],
+                     step=step, loss=loss_value if math.isfinite(loss_value) else None,
+                     split="test", frames=ev["frames"], samples=n_samples,
+                     samples_per_second=since["samples"] / max(since["seconds"], 1e-12),
+                     eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
+                     skipped_steps=guard.skipped_steps,
+                     dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
+                     first_step_seconds=first_step, geometry_seconds=stats["geometry_seconds"],
+                     frames_read=train.frames.n_read)
+        history.append(rec)
+        since.update(samples=0, seconds=0.0)
+        if log is not None:
+            log(f"step {step:6d}  {train_seconds:7.1f} s  test PSNR {ev['psnr']:6.2f} dB  SSIM "
+                f"{ev['ssim']:.3f} ({ev['frames']} frames)  {rec['samples_per_second']:.3g} "
+                "samples/s")
+        if run_dir is not None:
+            write_png(run_dir / "renders" / f"step_{step:07d}.png",
+                      side_by_side(frame_target(test, ev["indices"][0]), ev["images"][0]))
+
     with undo_new_run(run_dir, (DatasetError,), enabled=not resume), \
             lock_run_dir(run_dir, AvatarError, new_run=not resume):
         if run_dir is not None and not resume:
             checkpoints.mkdir(parents=True, exist_ok=True)
             config.to_json(run_dir / "config.json")
-        samples_since, seconds_since = 0, 0.0
         bar = progress(range(start + 1, config.steps + 1), desc=config.method,
                        disable=not show_progress, initial=start, total=config.steps)
         try:
             for step in bar:
                 if until is not None and step > until:
                     break
-                if first_step is None:
-                    first_step = time.perf_counter() - started
+                first_step = first_step or time.perf_counter() - started
                 with Stopwatch() as sw:
                     for group in optimizer.param_groups:
                         group["lr"] = learning_rate(config, step)
                     # one step; out of memory: the guard halves the batch and tries again
-                    n_samples, loss_value, skipped = guard.run(step, one_step)
+                    n_samples, loss_value, skipped = guard.run(
+                        step, lambda rays, step=step: one_step(rays, step))
                 guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
                 train.frames.check()  # a frame the background reader found broken
                 train_seconds += sw.seconds
-                seconds_since += sw.seconds
-                samples_since += n_samples
+                since["seconds"] += sw.seconds
+                since["samples"] += n_samples
                 final = step == config.steps
                 if final:
                     train.frames.wait()  # every training frame read and checked
                 if step % config.eval_every == 0 or final:
-                    renders = (FrameRenders(run_dir / "renders" / "test", "test", test)
-                               if final and run_dir is not None else None)
-                    ev = evaluate_avatar(field, test, frames=None if final else config.eval_frames,
-                                         show_progress=show_progress and final, on_frame=renders)
-                    if renders is not None:
-                        render_paths = renders.close()
-                    stats = train.stats
-                    rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"],
-                                 ssim=ev["ssim"], step=step,
-                                 loss=loss_value if math.isfinite(loss_value) else None,
-                                 split="test", frames=ev["frames"], samples=n_samples,
-                                 samples_per_second=samples_since / max(seconds_since, 1e-12),
-                                 eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
-                                 skipped_steps=guard.skipped_steps,
-                                 dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
-                                 first_step_seconds=first_step,
-                                 geometry_seconds=stats["geometry_seconds"],
-                                 frames_read=train.frames.n_read)
-                    history.append(rec)
-                    samples_since, seconds_since = 0, 0.0
-                    bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
-                    if log is not None:
-                        log(f"step {step:6d}  {train_seconds:7.1f} s  test PSNR {ev['psnr']:6.2f} "
-                            f"dB  SSIM {ev['ssim']:.3f} ({ev['frames']} frames)  "
-                            f"{rec['samples_per_second']:.3g} samples/s")
-                    if run_dir is not None:
-                        j = ev["indices"][0]
-                        write_png(run_dir / "renders" / f"step_{step:07d}.png",
-                                  side_by_side(frame_target(test, j), ev["images"][0]))
+                    evaluate(step, final, loss_value, n_samples)
+                    bar.set_postfix(psnr=f"{history[-1]['psnr']:.2f}")
                 if run_dir is not None and (step % config.checkpoint_every == 0 or final):
                     save_checkpoint(checkpoints, step, snapshot({"field": field}, optimizer,
                                                                 generator, train_seconds, config),

@@ -23,8 +23,9 @@ from nerf_edu.instrument import Report, Stopwatch, measure, record
 COLUMNS = ["method", "mesh", "triangles", "queries", "seconds", "queries_per_s", "speedup",
            "error", "samples", "dropped", "step", "psnr", "ssim"]
 SCALE_COLUMNS = ["method", "size", "frames", "first_step_seconds", "startup_seconds",
-                 "samples_per_second", "seconds_per_step", "peak_rss_mb", "base_rss_mb",
-                 "queries_per_s", "eval_seconds_per_frame"]
+                 "steady_samples_per_second", "samples_per_second",
+                 "geometry_seconds_per_frame", "peak_rss_mb", "base_rss_mb", "frames_mb",
+                 "cache_mb", "queries_per_s", "eval_seconds_per_frame"]
 TRAIN_COLUMNS = ["method", "scene", "step", "seconds", "psnr", "ssim", "samples_per_second",
                  "dropped_fraction", "params"]
 
@@ -167,17 +168,33 @@ def scale_sequence(size: int, frames: int, n_test: int = 4) -> Path:
     return Path(ensure_head_scene(size, frames, n_test=n_test, n_val=1, supersample=1))
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory in MiB: ``VmHWM`` of ``/proc/self/status`` (Linux;
+    unlike ``getrusage``'s ``ru_maxrss`` it starts afresh when a process is started, rather than
+    keeping the peak of the parent it was forked from), else ``ru_maxrss``."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
+
+
 def _scale_child(root: str, steps: int, options: dict, queue) -> None:
     """In a fresh process: train ``steps`` steps with the default config on ``root`` and
     report the clock at the first step, the rates and the peak resident memory."""
-    import resource
     import time
 
-    from nerf_edu.avatar.config import AvatarConfig
-    from nerf_edu.avatar.train import train_avatar
-
     try:
-        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        from nerf_edu.avatar.config import AvatarConfig
+        from nerf_edu.avatar.train import train_avatar
+
+        base = peak_rss_mb()
         cfg = AvatarConfig(data=root, steps=steps, eval_every=steps, **options)
         called = time.time()
         result = train_avatar(cfg, show_progress=False)
@@ -186,14 +203,22 @@ def _scale_child(root: str, steps: int, options: dict, queue) -> None:
                    "startup_seconds": result.first_step_seconds,
                    "train_seconds": result.train_seconds,
                    "samples_per_second": final["samples_per_second"],
+                   "steady_samples_per_second": stats["kept"] / max(
+                       result.train_seconds - stats["geometry_seconds"], 1e-9),
+                   "geometry_seconds_per_frame": stats["geometry_seconds"] / max(
+                       stats["geometry_builds"], 1),
                    "kept": stats["kept"], "queries": stats["queries"],
                    "queries_per_s": stats["candidates"] / max(stats["march_seconds"], 1e-9),
                    "geometry_seconds": stats["geometry_seconds"],
                    "geometry_builds": stats["geometry_builds"],
                    "frames_read": result.data.train.frames.n_read,
+                   "frames_mb": (result.data.train.frames.nbytes
+                                 + result.data.test.frames.nbytes) / 2**20,
+                   "cache_mb": (result.data.train.cached_bytes
+                                + result.data.test.cached_bytes) / 2**20,
+                   "read_seconds": result.data.train.frames.read_seconds,
                    "eval_seconds_per_frame": final["eval_seconds"] / final["frames"],
-                   "psnr": final["psnr"], "base_rss_mb": base,
-                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+                   "psnr": final["psnr"], "base_rss_mb": base, "peak_rss_mb": peak_rss_mb()})
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises
         queue.put({"error": f"{type(err).__name__}: {err}"})
 
@@ -205,19 +230,30 @@ def measure_sequence(root: str | Path, steps: int, timeout: float = 1800.0,
     ``first_step_seconds`` counted from the process's start (interpreter and imports
     included)."""
     import multiprocessing
+    import queue as queues
     import time
 
     ctx = multiprocessing.get_context("spawn")
-    queue = ctx.Queue()
+    results = ctx.Queue()
     started = time.time()
-    proc = ctx.Process(target=_scale_child, args=(str(root), steps, options, queue))
+    proc = ctx.Process(target=_scale_child, args=(str(root), steps, options, results))
     proc.start()
+    out = None
     try:
-        out = queue.get(timeout=timeout)
+        while out is None and time.time() - started < timeout:
+            try:
+                out = results.get(timeout=1.0)
+            except queues.Empty:
+                if not proc.is_alive():  # died without a word (killed, or out of memory)
+                    break
     finally:
         proc.join(timeout=60)
         if proc.is_alive():
             proc.kill()
+    if out is None:
+        raise RuntimeError(f"measure_sequence({root}): the measuring process ended without a "
+                           f"result (exit code {proc.exitcode}); in a script, start the "
+                           "benchmark under `if __name__ == '__main__':` (multiprocessing)")
     if "error" in out:
         raise RuntimeError(f"measure_sequence({root}): {out['error']}")
     out["first_step_seconds"] = out.pop("first_step_at") - started
@@ -230,8 +266,10 @@ def run_scale(fast: bool = False, *, sizes=None, frames=None, steps: int | None 
     """Cost against the size of the sequence: for each image size and number of frames, a
     fresh process trains ``steps`` steps (default 30; fast 5) with the default config and
     reports the seconds to its first step (from the process's start, and from the call of
-    the trainer), training samples/s, seconds per step, peak and start-up resident memory,
-    and the nearest-triangle queries/s of the marching.
+    the trainer), training samples/s (kept samples per second of training: all of it, and
+    without the one-off building of each frame's tree and band, which a frame pays once while
+    the cache holds it), seconds per step, peak and start-up resident memory, and the
+    nearest-triangle queries/s of the marching.
 
     Nothing is prepared per frame before the first step, so the time to the first step and
     the memory do not grow with the number of frames; the frames a run has read stay in
@@ -251,7 +289,10 @@ def run_scale(fast: bool = False, *, sizes=None, frames=None, steps: int | None 
     report.notes.append("first_step_seconds: from the start of a fresh process (interpreter "
                         "and imports included) to the first training step; startup_seconds: "
                         "from the call of train_avatar; peak_rss_mb: the process's peak "
-                        "resident memory (base_rss_mb: after imports)")
+                        "resident memory (base_rss_mb: after imports; frames_mb: what the "
+                        "frames read hold, uint8 images and float32 meshes; cache_mb: the "
+                        "trees and bands kept, at most cache_mb of the config); a background "
+                        "thread reads every frame while the run trains")
     return report
 
 
@@ -266,17 +307,23 @@ def plot_scale(report: Report, path=None):
         rs = sorted((r for r in recs if r["size"] == size), key=lambda r: r["frames"])
         x = [r["frames"] for r in rs]
         axes[0].plot(x, [r["first_step_seconds"] for r in rs], "o-", label=f"{size}² px")
-        axes[1].plot(x, [r["samples_per_second"] for r in rs], "o-", label=f"{size}² px")
-        axes[2].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=f"{size}² px")
-    for ax, label in zip(axes, ("time to the first step [s]", "training samples per second "
-                                "[1/s]", "peak resident memory [MiB]"), strict=True):
+        axes[1].plot(x, [r["steady_samples_per_second"] for r in rs], "o-",
+                     label=f"{size}² px")
+        line, = axes[2].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=f"{size}² px")
+        axes[2].plot(x, [r["peak_rss_mb"] - r.get("frames_mb", 0) - r.get("cache_mb", 0)
+                         for r in rs], "s--", color=line.get_color(), alpha=0.6,
+                     label=f"{size}² px, less frames and cache")
+    for ax, label in zip(axes, ("time to the first step [s]",
+                                "training samples/s, builds excluded [1/s]",
+                                "peak resident memory [MiB]"), strict=True):
         ax.set_xlabel("frames in the sequence [count]")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
+    axes[2].legend(fontsize=7)
     fig.suptitle("Avatar trainer: cost against the size of the sequence (fresh process each)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     if path:
         fig.savefig(path, dpi=120)
     return fig
