@@ -174,9 +174,8 @@ def test_window_of_frames_when_the_cache_holds_fewer_than_the_sequence(trained):
     """With a cache of ~3 frames' geometry, each step draws from a window of 3 frames that
     moves on by one frame per step through shuffles of all frames: each frame enters once per
     epoch, every frame is covered, and a step builds at most one new frame's geometry."""
-    from nerf_edu.avatar.frames import FrameStore
-
     from nerf_edu.avatar.bvh import MeshBVH
+    from nerf_edu.avatar.frames import FrameStore
 
     full = trained.data.train
     n_v, n_f = len(full.frames.canonical), len(full.frames.triangles)

@@ -89,7 +89,7 @@ def sources(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(autouse=True)
 def _isolated(tmp_path_factory, monkeypatch):
-    """Built-in scenes and prepared samples go to a private cache, never ~/.cache."""
+    """Built-in scenes go to a private cache, never ~/.cache."""
     monkeypatch.setenv("NERF_EDU_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 
 

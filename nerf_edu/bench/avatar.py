@@ -337,21 +337,23 @@ def run_training(fast: bool = False, *, variants=VARIANTS, data: str | None = No
     and record test PSNR/SSIM against training seconds at every evaluation.
 
     ``data``: an INSTA folder (default: the built-in head); ``size``/``steps`` default to
-    48 px / 300 steps (fast) or 64 px / 900 steps. Records: method, scene, step, seconds
-    (training only, the one-off sample preparation is ``prepare_seconds``), psnr, ssim,
-    samples (per step), samples_per_second, dropped_fraction, params, steps. ``results``: a
-    list that receives each variant's :class:`~nerf_edu.avatar.train.AvatarResult`."""
-    from nerf_edu.avatar.train import AvatarConfig, train_avatar
+    48 px / 300 steps (fast) or the main job's 128 px / 1000 steps. Records: method, scene,
+    step, seconds (training steps only: frames are read and their trees built inside the
+    steps that first draw them), psnr, ssim, samples (kept, per step), samples_per_second,
+    dropped_fraction, params, steps. ``results``: a list that receives each variant's
+    :class:`~nerf_edu.avatar.train.AvatarResult`; the variants share one read of the frames."""
+    from nerf_edu.avatar.config import AvatarConfig
+    from nerf_edu.avatar.train import train_avatar
 
-    size = size or (48 if fast else 64)
-    steps = steps or (300 if fast else 900)
+    size = size or (48 if fast else 128)
+    steps = steps or (300 if fast else 1000)
     report = Report("avatar-train")
     shared = None
     for label, model, expression in variants:
         cfg = AvatarConfig(data=data, scene_size=size, model=model, expression=expression,
                            steps=steps, eval_every=max(steps // 6, 1), **overrides)
         result = train_avatar(cfg, data=shared, show_progress=show_progress)
-        shared = result.data  # the same prepared frames for every variant
+        shared = result.data  # the same frames, read once, for every variant
         if results is not None:
             results.append(result)
         n_params = result.field.n_params()
@@ -359,8 +361,8 @@ def run_training(fast: bool = False, *, variants=VARIANTS, data: str | None = No
             report.add({**rec, "method": label, "scene": scene, "params": n_params,
                         "steps": steps, "size": size})
     report.notes.append("PSNR/SSIM: mean over the test frames (novel expressions and poses), "
-                        "full images over white; seconds = training time only (sample "
-                        "preparation is prepare_seconds, once per scene, cached on disk)")
+                        "full images over white; seconds = training steps only (reading a "
+                        "frame and building its tree happen in the first step that draws it)")
     return report
 
 
