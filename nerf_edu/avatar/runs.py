@@ -161,5 +161,5 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
             f"{final['ssim']:.3f} over {final['frames']} test frames, "
             f"{result.train_seconds:.1f} s of training, first step after "
             f"{result.first_step_seconds:.1f} s ({final['dropped_fraction']:.1%} of samples "
-            f"skipped by the mesh distance); renders in {paths[-1].parent}")
+            f"skipped: far from the mesh or hidden behind it); renders in {paths[-1].parent}")
     return result
