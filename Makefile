@@ -21,6 +21,9 @@ $(BIN)/.installed: pyproject.toml
 	      $(BIN)/python -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu ) && \
 	    $(BIN)/python -m pip install -q -e ".[test,book]"; \
 	fi
+	# Compile the fused CPU kernels now rather than on first use (about 40 s; without a C++
+	# compiler this prints one warning and everything runs on the pure-torch reference).
+	$(BIN)/python -c "from nerf_edu import kernels; kernels.available()"
 	touch $@
 
 setup: $(BIN)/.installed

@@ -28,3 +28,23 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"reference data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="module", params=["fused", "reference"])
+def kernel_path(request):
+    """Run a module's tests twice: with the fused CPU kernels of :mod:`nerf_edu.kernels`
+    (skipped where they cannot be built) and with the pure-torch reference they replace
+    (``kernels.available`` patched to False, as on a machine without a compiler)."""
+    from nerf_edu import kernels
+
+    if request.param == "fused":
+        if not kernels.available():
+            pytest.skip(f"fused kernels unavailable: {kernels.reason()}")
+        yield "fused"
+        return
+    saved = kernels.available
+    kernels.available = lambda: False
+    try:
+        yield "reference"
+    finally:
+        kernels.available = saved

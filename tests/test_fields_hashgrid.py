@@ -22,6 +22,9 @@ from nerf_edu.fields.hashgrid import (
     trilinear_weights,
 )
 
+# every test here runs on the fused kernels and on the torch reference (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_path")
+
 SMALL = {"otype": "HashGrid", "n_levels": 5, "n_features_per_level": 2, "log2_hashmap_size": 7,
          "base_resolution": 2, "per_level_scale": 1.8}
 

@@ -15,6 +15,9 @@ from hypothesis import strategies as st
 
 from nerf_edu.render import composite, optical_depth, transmittance
 
+# every test here runs on the fused kernels and on the torch reference (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_path")
+
 mpmath.mp.dps = 30
 
 

@@ -17,6 +17,9 @@ from nerf_edu.render.packed import (
     packed_transmittance,
 )
 
+# every test here runs on the fused kernels and on the torch reference (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_path")
+
 
 def _random_packed(seed: int, n_rays: int = 7, max_count: int = 9):
     gen = torch.Generator().manual_seed(seed)
@@ -104,7 +107,7 @@ def test_gradcheck():
 
 
 @given(st.integers(0, 2**20))
-def test_properties(seed):
+def test_properties(kernel_path, seed):
     sigma, color, t0, t1, rays, n_rays = _random_packed(seed)
     out = composite_packed(sigma, color, t0, t1, rays, n_rays)
     assert bool((out.weights >= 0).all())
@@ -112,7 +115,10 @@ def test_properties(seed):
     torch.testing.assert_close(sums, out.opacity, rtol=0, atol=1e-12)
     assert bool((out.opacity <= 1).all())
     trans = packed_transmittance(sigma, t1 - t0, rays, n_rays)
-    torch.testing.assert_close(trans, out.transmittance, rtol=0, atol=0)
+    # the reference path computes T exactly as packed_transmittance does; the fused kernel sums
+    # the optical depths in its own loop (a few ulp apart)
+    tol = 0 if kernel_path == "reference" else 4e-16
+    torch.testing.assert_close(trans, out.transmittance, rtol=tol, atol=0)
     info = pack_info(rays, n_rays)
     later = info.position > 0
     assert bool((trans[later] <= trans[torch.nonzero(later).flatten() - 1]).all())

@@ -45,6 +45,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from nerf_edu import kernels
+
 __all__ = [
     "HASH_IMPLEMENTATIONS",
     "PRIMES",
@@ -63,11 +65,14 @@ __all__ = [
 PRIMES = (1, 2654435761, 805459861)
 _MASK32 = 0xFFFFFFFF
 
+#: ``"auto"`` (default): ``"fused"`` where it applies, else ``"scatter"``;
+#: ``"fused"``: the fused CPU kernel of :mod:`nerf_edu.kernels` (one pass per level, no index
+#: tensor; CPU, float32/64, no gradient with respect to the points, dense gradients);
 #: ``"scatter"``: custom autograd.Function (fused ``embedding_bag`` forward, ``index_add_`` or
-#: sparse backward);
+#: sparse backward) — the torch reference, and what runs on CUDA;
 #: ``"autograd"``: plain indexing, torch differentiates it (materialises (P, L, 8, F) twice);
 #: ``"embedding_bag"``: torch's fused weighted gather-sum (its backward is torch's own).
-HASH_IMPLEMENTATIONS = ("scatter", "autograd", "embedding_bag")
+HASH_IMPLEMENTATIONS = ("auto", "fused", "scatter", "autograd", "embedding_bag")
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,7 +296,7 @@ class HashGrid(nn.Module):
         per_level_scale: float | None = None,
         finest_resolution: int | None = None,
         *,
-        implementation: str = "scatter",
+        implementation: str = "auto",
         sparse_grad: bool = False,
         dtype: torch.dtype = torch.float32,
         generator: torch.Generator | None = None,
@@ -340,6 +345,7 @@ class HashGrid(nn.Module):
         self.params = nn.Parameter(params)
         self.register_buffer("_res", torch.tensor(self.resolutions, dtype=torch.int64), False)
         self.register_buffer("_offsets", torch.tensor(offsets, dtype=torch.int64), False)
+        self.register_buffer("_dense", torch.tensor(self.dense_levels, dtype=torch.bool), False)
 
     # -- configuration ------------------------------------------------------------------------
 
@@ -451,8 +457,12 @@ class HashGrid(nn.Module):
             )
         lead = points.shape[:-1]
         x = points.reshape(-1, 3).to(self.params.dtype)
+        if self.uses_fused(x):
+            out = kernels.hash_encode_fused(x, self.params, self._res, self._offsets,
+                                            self._dense, self.log2_hashmap_size)
+            return out.reshape(*lead, self.out_dim)
         index, weights = self.corners(x)
-        if self.implementation == "scatter":
+        if self.implementation in ("scatter", "auto", "fused"):
             out = _HashGather.apply(self.params, index, weights, self.sparse_grad)
         elif self.implementation == "autograd":
             out = (weights.unsqueeze(-1) * self.params[index]).sum(dim=-2)
@@ -464,6 +474,13 @@ class HashGrid(nn.Module):
                 sparse=self.sparse_grad,
             )
         return out.reshape(*lead, self.out_dim)
+
+    def uses_fused(self, points: torch.Tensor) -> bool:
+        """Whether :meth:`forward` on ``points`` runs the fused kernel: implementation ``auto``
+        or ``fused``, CPU tensors of float32/64, no gradient asked for the points, dense table
+        gradients, and the kernels available (:func:`nerf_edu.kernels.available`)."""
+        return (self.implementation in ("auto", "fused") and not self.sparse_grad
+                and not points.requires_grad and kernels.usable(points, self.params))
 
     # -- collisions ---------------------------------------------------------------------------
 

@@ -27,9 +27,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["CompositeResult", "alpha", "composite", "optical_depth", "transmittance"]
+from nerf_edu import kernels
+
+__all__ = ["IMPLEMENTATIONS", "CompositeResult", "alpha", "composite", "optical_depth",
+           "transmittance"]
 
 _HALF = (torch.float16, torch.bfloat16)
+#: ``auto``: the fused CPU kernel where it applies, else the reference; ``fused``: the same;
+#: ``reference``: always the torch code of :func:`composite`.
+IMPLEMENTATIONS = ("auto", "fused", "reference")
 
 
 class CompositeResult(NamedTuple):
@@ -104,6 +110,8 @@ def composite(
     deltas: Tensor,
     background: Tensor | float | None = None,
     t: Tensor | None = None,
+    *,
+    implementation: str = "auto",
 ) -> CompositeResult:
     r"""Composite samples along rays (NeRF eq. 3), exactly for piecewise-constant media.
 
@@ -119,6 +127,10 @@ def composite(
         background: colour behind the medium, shape ``(C,)``, ``(..., C)`` or a float; ``None``
             means black (nothing is added).
         t: sample distances, shape ``(..., N)``; gives ``depth`` :math:`= \sum_i w_i t_i`.
+        implementation: ``"reference"`` — the torch code below, line by line the equations;
+            ``"fused"`` / ``"auto"`` (default) — the same numbers from one fused CPU kernel
+            (:mod:`nerf_edu.kernels`) where it applies (CPU, float32 / float64), else the
+            reference.
 
     Returns:
         :class:`CompositeResult` ``(rgb, weights, transmittance, opacity, depth)`` in the input
@@ -161,6 +173,12 @@ def composite(
         raise ValueError(f"composite: 't' must be a tensor of shape (..., N) = "
                          f"{tuple(sigma.shape)}, got {getattr(t, 'shape', type(t).__name__)}")
     dtype, compute = _compute_dtype(sigma, color, deltas)
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"composite: 'implementation' must be one of {IMPLEMENTATIONS}, got "
+                         f"{implementation!r}")
+    if implementation != "reference" and sigma.shape[-1] > 0 and kernels.usable(sigma, color,
+                                                                                 deltas, t):
+        return _composite_fused(sigma, color, deltas, background, t)
 
     tau = optical_depth(_widen(sigma, dtype, compute), _widen(deltas, dtype, compute))
     trans = transmittance(tau)  # (..., N + 1)
@@ -178,3 +196,24 @@ def composite(
         rgb, weights, opacity = rgb.to(dtype), weights.to(dtype), opacity.to(dtype)
         return CompositeResult(rgb, weights, trans[..., :-1].to(dtype), opacity, depth)
     return CompositeResult(rgb, weights, trans[..., :-1], opacity, depth)
+
+
+def _composite_fused(sigma: Tensor, color: Tensor, deltas: Tensor, background, t) -> \
+        CompositeResult:
+    """:func:`composite` through :func:`nerf_edu.kernels.composite_fused`: the batch (..., N)
+    as R equal-length rays."""
+    batch, n, c = sigma.shape[:-1], sigma.shape[-1], color.shape[-1]
+    r = sigma[..., 0].numel()
+    first = torch.arange(r + 1, dtype=torch.int64) * n
+    flat = lambda x: x.expand(sigma.shape).reshape(-1)  # noqa: E731
+    bg = None
+    if background is not None:
+        bg = torch.as_tensor(background, dtype=sigma.dtype)
+        bg = bg.expand(c) if bg.ndim == 0 else bg
+        bg = bg if bg.ndim == 1 else bg.expand(*batch, c).reshape(r, c)
+    rgb, opacity, depth, weights, trans = kernels.composite_fused(
+        flat(sigma), color.reshape(-1, c), flat(deltas), None if t is None else flat(t), first,
+        bg)
+    return CompositeResult(rgb.reshape(*batch, c), weights.reshape(sigma.shape),
+                           trans.reshape(sigma.shape), opacity.reshape(batch),
+                           None if t is None else depth.reshape(batch))

@@ -35,6 +35,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from nerf_edu import kernels
 from nerf_edu.render.composite import CompositeResult, composite
 
 __all__ = [
@@ -139,6 +140,8 @@ def composite_packed(
     ray_indices: Tensor,
     n_rays: int,
     background: Tensor | float | None = None,
+    *,
+    implementation: str = "auto",
 ) -> CompositeResult:
     r"""NeRF's eq. 3 on packed samples; equal to :func:`~nerf_edu.render.composite.composite`
     on the same samples laid out per ray.
@@ -147,7 +150,9 @@ def composite_packed(
         sigma: (S,) densities; color: (S, C); t_starts, t_ends: (S,) segment ends, so
             :math:`\delta_i = t^\text{end}_i - t^\text{start}_i` and the depth uses the
             midpoints; ray_indices: (S,) sorted ray of each sample; n_rays: number of rays;
-            background: as in ``composite``.
+            background: as in ``composite``; implementation: ``"reference"`` pads and calls
+            the reference :func:`~nerf_edu.render.composite.composite`, ``"auto"`` (default)
+            composites each ray's samples in place with the fused CPU kernel where it applies.
 
     Returns:
         :class:`~nerf_edu.render.composite.CompositeResult` with ``rgb`` (n_rays, C),
@@ -163,10 +168,21 @@ def composite_packed(
         raise ValueError(f"composite_packed: sigma must be (S,) and color (S, C), got "
                          f"{tuple(sigma.shape)} and {tuple(color.shape)}")
     info = pack_info(ray_indices, n_rays)
-    pad = lambda v: packed_to_padded(v, info, ray_indices, n_rays)  # noqa: E731
     deltas = t_ends - t_starts
-    out = composite(pad(sigma), pad(color), pad(deltas), background=background,
-                    t=pad(0.5 * (t_starts + t_ends)))
+    t_mid = 0.5 * (t_starts + t_ends)
+    if implementation != "reference" and kernels.usable(sigma, color, deltas, t_mid):
+        bg = background
+        if bg is not None:
+            bg = torch.as_tensor(bg, dtype=sigma.dtype)
+            bg = bg.expand(color.shape[1]) if bg.ndim == 0 else bg
+        first = torch.cat([info.first, info.first.new_tensor([s])]) if n_rays else \
+            torch.zeros(1, dtype=torch.int64)
+        rgb, opacity, depth, weights, trans = kernels.composite_fused(sigma, color, deltas, t_mid,
+                                                                      first, bg)
+        return CompositeResult(rgb, weights, trans, opacity, depth)
+    pad = lambda v: packed_to_padded(v, info, ray_indices, n_rays)  # noqa: E731
+    out = composite(pad(sigma), pad(color), pad(deltas), background=background, t=pad(t_mid),
+                    implementation="reference")
     rows, cols = ray_indices.long(), info.position
     return CompositeResult(out.rgb, out.weights[rows, cols], out.transmittance[rows, cols],
                            out.opacity, out.depth)
