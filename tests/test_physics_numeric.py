@@ -67,11 +67,13 @@ def test_restart_at_breaks_and_dense_output():
     r = problem.numeric(method="DOP853", rtol=1e-10, s_eval=s_eval, restart_at_breaks=True)
     exact = solve_exact(problem.medium, s_eval, problem.I0)
     assert np.allclose(r.s_eval, s_eval) and np.allclose(r.I_eval, exact, rtol=1e-8)
-    plain = problem.numeric(method="DOP853", rtol=1e-10)
     ref = problem.reference()
     # Stepping across the jumps costs accuracy; restarting at them recovers it (it costs a few
-    # more evaluations: every restart re-estimates the first step).
-    assert relative_error(r.value, ref) < relative_error(plain.value, ref) / 3
+    # more evaluations: every restart re-estimates the first step). Compared at rtol 1e-8: at
+    # 1e-10 both runs sit at DOP853's floor of about 3e-12 (scipy 1.17: 4.6e-12 vs 2.8e-12).
+    restarted = problem.numeric(method="DOP853", rtol=1e-8, restart_at_breaks=True)
+    plain = problem.numeric(method="DOP853", rtol=1e-8)
+    assert relative_error(restarted.value, ref) < relative_error(plain.value, ref) / 3
 
 
 def test_bad_arguments_raise():

@@ -24,10 +24,13 @@ media it applies when the optical depth :math:`D = \int\kappa\,ds` is known
 from __future__ import annotations
 
 from collections.abc import Sequence
+from math import exp as _exp
+from math import expm1 as _expm1
+from math import inf as _INF
 
 import numpy as np
 
-from .medium import Medium, Piecewise, Varying, evaluate
+from .medium import COEFFICIENTS, Medium, Piecewise, Varying, evaluate
 from .terms import TERMS, check_terms
 
 __all__ = [
@@ -42,6 +45,7 @@ __all__ = [
 
 _EXTINCTION = {"absorption": "tau_a", "out_scattering": "tau_s"}
 _SOURCE = {"emission": ("tau_a", "I_e"), "in_scattering": ("tau_s", "I_s")}
+_NINF = -_INF
 
 
 def phi(x):
@@ -188,10 +192,70 @@ def solve_exact(
     Returns:
         float for scalar ``s``, else an array of the shape of ``s``.
 
+    A float ``s`` on a medium whose coefficients are all numbers takes a scalar fast path,
+    about 150 times cheaper (under a microsecond a call): the same operations on Python floats
+    instead of numpy arrays, the same result and the same errors.
+
     >>> m = Medium.piecewise([0, 1, 2], tau_a=[1.0, 1e6], I_e=[0.0, 3.0])
     >>> float(solve_exact(m, 2.0, I0=1.0))   # the optically thick slab forgets I0
     3.0
     """
+    # Fast path: a float s on a homogeneous medium, the call a benchmark or a per-ray loop makes.
+    # The same operations as the array path (_kappa_q, segment_solution, phi) in the same order,
+    # on Python floats with math.exp/math.expm1, and only the checks that can fail here, with the
+    # array path's messages in its order. It is inline (no helper call) because a call is a
+    # sizeable part of its ~1 µs (so are the lookups of math.exp & co: module aliases); tests
+    # compare it with _solve_general bit for bit.
+    if type(s) is float and type(I0) is float and type(s0) is float:
+        try:
+            ta = medium.tau_a
+            ts = medium.tau_s
+            ie = medium.I_e
+            i_s = medium.I_s
+        except AttributeError:  # not a Medium: the array path says what is wrong
+            ta = None
+        if type(ta) is float and type(ts) is float and type(ie) is float and type(i_s) is float:
+            if terms is TERMS:
+                flags = None
+            else:
+                try:
+                    flags = _TERM_FLAGS[terms]
+                except (KeyError, TypeError):  # not cached yet, or unhashable (a list)
+                    flags = _term_flags(terms)
+            # finite I0 >= 0 and finite s0 <= s (every comparison with NaN is False)
+            if not (0.0 <= I0 < _INF and _NINF < s0 <= s < _INF):
+                _refuse_scalar(I0, s, s0)
+            if flags is None:  # all four terms: _kappa_q's sums, unrolled
+                kappa = 0.0 + ta + ts
+                q = 0.0 + ta * ie + ts * i_s
+            else:
+                absorption, out_scattering, emission, in_scattering = flags
+                kappa = 0.0
+                if absorption:
+                    kappa = kappa + ta
+                if out_scattering:
+                    kappa = kappa + ts
+                q = 0.0
+                if emission:
+                    q = q + ta * ie
+                if in_scattering:
+                    q = q + ts * i_s
+            delta = s - s0
+            x = kappa * delta
+            minus_x = -x
+            ph = -_expm1(minus_x) / x if x > 0.0 else 1.0
+            return I0 * _exp(minus_x) + q * delta * ph
+    elif _scalar_like(s) and _scalar_like(I0) and _scalar_like(s0) and _homogeneous(medium):
+        # An int, numpy scalar or 0-d array: the array path reads it as this float.
+        try:
+            return solve_exact(medium, float(s), float(I0), s0=float(s0), terms=terms)
+        except ValueError:
+            pass  # bad input: the array path raises the error, naming the values as given
+    return _solve_general(medium, s, I0, s0, terms)
+
+
+def _solve_general(medium: Medium, s, I0, s0, terms):
+    """:func:`solve_exact` for every input: arrays, piecewise and varying media."""
     terms = check_terms(terms)
     if not (np.isfinite(I0) and I0 >= 0):
         raise ValueError(f"solve_exact: I0 must be finite and >= 0, got {I0!r}")
@@ -234,3 +298,52 @@ def _solve_piecewise(medium: Medium, terms, s_arr, I0: float, s0: float):
         I_start[k + 1] = segment_solution(I_start[k], kappa[k], q[k], ends[k] - starts[k])
     k = np.clip(np.searchsorted(starts, s_arr, side="right") - 1, 0, starts.size - 1)
     return segment_solution(I_start[k], kappa[k], q[k], s_arr - starts[k])
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers of the scalar fast path in solve_exact.
+
+# Validated terms -> (absorption, out_scattering, emission, in_scattering) flags. Bounded, so
+# that a caller inventing ever new (valid) tuples cannot grow it without limit.
+_TERM_FLAGS: dict = {}
+_TERM_FLAGS_MAX = 256
+
+
+def _term_flags(terms) -> tuple[bool, bool, bool, bool]:
+    """:func:`check_terms` (same errors) as the four flags the fast path needs; cached for
+    tuples and model names, recomputed for anything else (lists)."""
+    checked = check_terms(terms)
+    flags = tuple(t in checked for t in ("absorption", "out_scattering", "emission",
+                                         "in_scattering"))
+    # Only tuples and strings: a valid one holds only strings, so it is hashable, and it cannot
+    # change (a generator or a set could be hashable and still mean something else next time).
+    if type(terms) in (tuple, str) and len(_TERM_FLAGS) < _TERM_FLAGS_MAX:
+        _TERM_FLAGS[terms] = flags
+    return flags
+
+
+def _refuse_scalar(I0: float, s: float, s0: float) -> None:
+    """The fast path's input checks, one by one in the array path's order, with its messages
+    (the last one is what :meth:`Medium.check` refuses for a medium of numbers)."""
+    if not (I0 >= 0.0 and I0 != _INF):
+        raise ValueError(f"solve_exact: I0 must be finite and >= 0, got {I0!r}")
+    if s < s0 or not _NINF < s < _INF:
+        raise ValueError(f"solve_exact: every s must be finite and >= s0 = {s0}")
+    raise ValueError(f"need finite s0 <= s, got s0={s0!r}, s={s!r}")
+
+
+def _homogeneous(medium) -> bool:
+    """True when the four coefficients are numbers (what the fast path computes with)."""
+    return all(type(getattr(medium, k, None)) is float for k in COEFFICIENTS)
+
+
+def _scalar_like(x) -> bool:
+    """A real number that ``np.asarray(x, dtype=float)`` reads as ``float(x)``: an int (not a
+    bool; below 1e300, so float() cannot overflow), a numpy real scalar or a 0-d real array."""
+    if isinstance(x, bool | np.bool_):
+        return False
+    if isinstance(x, int):
+        return -1e300 < x < 1e300
+    if isinstance(x, float | np.integer | np.floating):
+        return True
+    return isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in "fiu"

@@ -5,6 +5,10 @@ Each record (made by :func:`nerf_edu.instrument.record`) holds ``problem``, ``me
 ``njev``, ``status`` and ``message``. A solve that gives up or fails keeps its record with
 ``error = None`` and its status/message — the table shows the failure instead of hiding it.
 
+A closed form on a homogeneous medium takes about a microsecond, and a stopwatch around one call
+would add about half as much again, so its ``seconds`` are per call: the fastest of several
+batches of ``calls`` back-to-back calls, divided by ``calls`` (:func:`closed_form_timing`).
+
 >>> from nerf_edu.physics.problems import get_problem
 >>> recs = work_precision([get_problem("I0 = 0")], ["closed form", "RK45"], [1e-6],
 ...                       show_progress=False)
@@ -16,15 +20,27 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from ..instrument import measure, progress, record
+from ..instrument import Timing, measure, progress, record
+from .exact import solve_exact
 from .montecarlo import monte_carlo_convergence
 from .numeric import METHODS, solve_numeric
 from .problems import Problem
 
-__all__ = ["CLOSED_FORM", "monte_carlo_records", "relative_error", "work_precision"]
+__all__ = [
+    "CLOSED_FORM",
+    "CLOSED_FORM_BATCH_S",
+    "closed_form_timing",
+    "monte_carlo_records",
+    "relative_error",
+    "work_precision",
+]
 
 #: The method name under which :func:`~nerf_edu.physics.solve_exact` appears in the records.
 CLOSED_FORM = "closed form"
+
+#: Seconds one timed batch of closed-form calls lasts (at least); long enough that the clock's
+#: resolution and overhead vanish, short enough for the fast mode.
+CLOSED_FORM_BATCH_S = 0.02
 
 
 def relative_error(value: float, reference) -> float:
@@ -70,10 +86,10 @@ def work_precision(
     for problem, method, rtol in progress(points, desc="work-precision", disable=not show_progress):
         common = {"problem": problem.name, "rtol": rtol}
         if method == CLOSED_FORM:
-            t = measure(problem.exact, repeats=max(3, repeats), warmup=1)
+            t, calls = closed_form_timing(problem, repeats=max(5, repeats))
             err = relative_error(t.value, refs[problem.name])
             records.append(record(method, seconds=t.min, error=err, nfev=0, njev=0, status=0,
-                                  message="", **common))
+                                  message="", calls=calls, **common))
             continue
 
         def solve(problem=problem, method=method, rtol=rtol):
@@ -94,6 +110,35 @@ def work_precision(
         rec.setdefault("error", None)  # a failed solve has no error: null in JSON, "-" in tables
         records.append(rec)
     return records
+
+
+def _closed_form_batch(problem: Problem, calls: int) -> float:
+    """``calls`` calls of solve_exact on ``problem`` — the call :meth:`Problem.exact` makes,
+    written out so that no wrapper's cost is timed with it; returns the last value."""
+    medium, s, I0, terms = problem.medium, problem.s, problem.I0, problem.terms
+    value = None
+    for _ in range(calls):
+        value = solve_exact(medium, s, I0, terms=terms)
+    return value
+
+
+def closed_form_timing(problem: Problem, *, repeats: int = 5,
+                       batch_seconds: float = CLOSED_FORM_BATCH_S) -> tuple[Timing, int]:
+    """Seconds per call of :func:`~nerf_edu.physics.solve_exact` on ``problem``, timeit-style:
+    ``calls`` grows (1, 2, 5, 10, 20, ...) until a batch of ``calls`` back-to-back calls takes
+    ``batch_seconds``; then ``repeats`` batches are timed with :func:`~nerf_edu.instrument.measure`.
+    Returns the Timing divided by ``calls`` (``min`` is the cost, ``value`` the result) and
+    ``calls``. The loop's own cost (~20 ns a call) is included.
+    """
+    calls, steps = 1, (2, 2.5, 2)
+    for k in range(60):
+        if measure(_closed_form_batch, problem, calls, repeats=1, warmup=0).min >= batch_seconds:
+            break
+        calls = int(calls * steps[k % 3])
+    t = measure(_closed_form_batch, problem, calls, repeats=repeats, warmup=1)
+    per_call = Timing(t.min / calls, t.median / calls, t.repeats,
+                      tuple(x / calls for x in t.times), t.value)
+    return per_call, calls
 
 
 def monte_carlo_records(problem: Problem, ns: Sequence[int], *, repeats: int = 16,
