@@ -49,8 +49,15 @@ _TRAIN_OPTIONS = {
     "model": (str, "radiance field to train: nerf | ngp (hash grid) | voxel (dense grid) | "
                    "avatar | static (default: avatar on the built-in head or an INSTA folder, "
                    "nerf on a transforms.json folder)"),
-    "steps": (int, "optimisation steps"),
-    "batch_rays": (int, "rays per step"),
+    "steps": (int, "optimisation steps (unlimited when --max-seconds is given without it)"),
+    "max_seconds": (float, "train for this many seconds (steps and periodic evaluations), "
+                           "then evaluate and save"),
+    "batch_rays": (int, "rays per step (with a samples budget: of the first step)"),
+    "batch_samples": (int, "ngp / voxel: field samples per step; the rays per step follow "
+                           "(default: 65536 on a capture with aabb_scale > 1, else off; 0 = "
+                           "off)"),
+    "eval_pixels": (int, "render periodic evaluations at a pixel stride that keeps at most "
+                         "this many pixels per view (16384)"),
     "n_coarse": (int, "coarse samples per ray"),
     "n_fine": (int, "fine (hierarchical) samples per ray; 0 = coarse only"),
     "downscale": (float, "shrink the images by this factor"),
@@ -67,6 +74,9 @@ _TRAIN_OPTIONS = {
     "field": (str, "ngp / voxel: JSON merged into the field config, e.g. "
                    "'{\"encoding\": {\"log2_hashmap_size\": 14}}'"),
     "step_size": (float, "ngp / voxel: marching step (default: base box diagonal / 256)"),
+    "max_samples_per_ray": (int, "ngp / voxel: a ray with more samples keeps every k-th, k "
+                                 "steps wide (default: 128 on a capture with aabb_scale > 1, "
+                                 "else off; 0 = off)"),
     "grid_resolution": (int, "ngp / voxel: occupancy grid cells per axis (32)"),
     "grid_every": (int, "ngp / voxel: update the occupancy grid every N steps (16)"),
     "epsilon": (float, "ngp / voxel: early termination below transmittance epsilon "
@@ -147,6 +157,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if _wants_avatar(args):
         return _cmd_train_avatar(args)
     given = {k: getattr(args, k) for k in _TRAIN_OPTIONS if getattr(args, k) is not None}
+    if "max_seconds" in given and "steps" not in given and not args.resume:
+        given["steps"] = 10**9  # the time budget decides
     if args.data is not None:
         given["data"] = str(Path(args.data).resolve())
     if args.strict:

@@ -82,21 +82,24 @@ def progress(iterable: Iterable | None = None, **kwargs: Any):
 
 
 class Stopwatch:
-    """Context manager measuring wall-clock seconds with :func:`time.perf_counter`.
+    """Context manager measuring wall-clock seconds with :func:`time.perf_counter`, and the CPU
+    seconds the process used meanwhile (all its threads, :func:`time.process_time`) in
+    ``cpu_seconds``: the measure that another program on the same cores does not inflate.
 
     >>> with Stopwatch() as sw:
     ...     _ = sum(range(100))
-    >>> sw.seconds >= 0
+    >>> sw.seconds >= 0 and sw.cpu_seconds >= 0
     True
     """
 
     def __init__(self, sync: Callable[[], None] | None = None) -> None:
         self.sync = sync
-        self.seconds = math.nan
+        self.seconds = self.cpu_seconds = math.nan
 
     def __enter__(self) -> Stopwatch:
         if self.sync is not None:
             self.sync()
+        self._cpu = time.process_time()
         self._start = time.perf_counter()
         return self
 
@@ -104,6 +107,7 @@ class Stopwatch:
         if self.sync is not None:
             self.sync()
         self.seconds = time.perf_counter() - self._start
+        self.cpu_seconds = time.process_time() - self._cpu
 
 
 @dataclass(frozen=True)

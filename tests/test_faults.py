@@ -179,10 +179,22 @@ def _truncate(run, other):
 
 
 def _flip_bytes(run, other):
+    """Up to 1 KiB flipped in the middle of the largest tensor's bytes (not in a zip header or
+    the pickle, which the reader would refuse on its own)."""
+    import struct
+    import zipfile
+
     path = _newest(run)
     data = bytearray(path.read_bytes())
-    mid = len(data) // 2
-    data[mid: mid + 1024] = bytes(b ^ 0xFF for b in data[mid: mid + 1024])
+    with zipfile.ZipFile(path) as archive:
+        entry = max((e for e in archive.infolist() if "/data/" in e.filename),
+                    key=lambda e: e.file_size)
+    name_len, extra_len = struct.unpack("<HH", data[entry.header_offset + 26:
+                                                    entry.header_offset + 30])
+    start = entry.header_offset + 30 + name_len + extra_len
+    n = min(1024, entry.file_size // 2)
+    mid = start + (entry.file_size - n) // 2
+    data[mid: mid + n] = bytes(b ^ 0xFF for b in data[mid: mid + n])
     path.write_bytes(bytes(data))
 
 

@@ -208,3 +208,44 @@ def test_render_packed_image_matches_render_packed():
                          epsilon=0.0, background=1.0)
     assert image.shape == (3, 4, 3) and samples == flat.samples_evaluated
     torch.testing.assert_close(image.reshape(12, 3), flat.rgb, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("cap", [1, 7, 40])
+def test_sample_cap_keeps_every_kth_sample_widened_to_k_steps(cap):
+    sigma_fn = _blocky_density(4)
+    grid = OccupancyGrid(AABB, resolution=R, n_cascades=2)
+    grid.update(0, sigma_fn, 0.02)
+    o, d, near, far = _camera_rays()
+    full = march_rays(o, d, near, far, 0.01, grid)
+    capped = march_rays(o, d, near, far, 0.01, grid, max_samples=cap)
+    n_full, n_capped = full.samples_per_ray(), capped.samples_per_ray()
+    k = ((n_full + cap - 1) // cap).clamp(min=1)
+    assert bool((n_capped <= cap).all()) and int(n_full.max()) > cap
+    # every k-th kept sample of each ray (the middle one of the first k) ...
+    assert torch.equal(n_capped, torch.where(n_full > 0, (n_full - (k - 1) // 2 + k - 1) // k,
+                                             0))
+    # ... at its own midpoint, widened to k steps: the same points, a coarser quadrature
+    sel = torch.isin(full.t_mid * 1e6 + full.ray_indices * 1e9,
+                     capped.t_mid * 1e6 + capped.ray_indices * 1e9)
+    torch.testing.assert_close(full.t_mid[sel], capped.t_mid, rtol=0, atol=1e-6)
+    torch.testing.assert_close(capped.deltas, (full.deltas[sel] * k[capped.ray_indices]),
+                               rtol=0, atol=1e-6)
+    # Σδ per ray within k steps of the uncapped one
+    def total(s):
+        return torch.zeros(s.n_rays, dtype=s.deltas.dtype).index_add_(0, s.ray_indices,
+                                                                      s.deltas)
+    assert bool(((total(capped) - total(full)).abs() <= k * 0.01 + 1e-5).all())
+    # rays at or under the cap are left exactly as they were
+    small = n_full <= cap
+    keep_small = small[full.ray_indices]
+    assert torch.equal(full.t_starts[keep_small], capped.t_starts[small[capped.ray_indices]])
+
+
+def test_sample_cap_random_phase_is_seeded_and_stays_on_kept_samples():
+    o, d, near, far = _camera_rays()
+    draws = [march_rays(o, d, near, far, 0.01, max_samples=16,
+                        generator=torch.Generator().manual_seed(s)) for s in (0, 0, 1)]
+    assert torch.equal(draws[0].t_starts, draws[1].t_starts)
+    assert not torch.equal(draws[0].t_starts, draws[2].t_starts)
+    for s in draws:
+        assert bool((s.samples_per_ray() <= 16).all())

@@ -258,6 +258,8 @@ def march_rays(
     step_size: float,
     grid: OccupancyGrid | None = None,
     *,
+    max_samples: int | None = None,
+    generator: torch.Generator | None = None,
     chunk: int = 2**22,
 ) -> PackedSamples:
     r"""Fixed-step samples :math:`t^\text{start}_i = t_\text{near} + i\,\Delta t`,
@@ -267,6 +269,15 @@ def march_rays(
     origins, directions: (R, 3); near, far: (R,) (a ray with far <= near gets no sample).
     Returns :class:`~nerf_edu.render.packed.PackedSamples` sorted by ray, front to back.
     ``chunk`` bounds the rays × steps examined at once.
+
+    ``max_samples``: a ray that keeps :math:`n > n_\max` samples keeps every k-th of them,
+    :math:`k = \lceil n / n_\max \rceil`, each widened about its midpoint to k steps (so
+    :math:`\sum\delta` over the ray changes by less than k steps): a k-times coarser
+    quadrature of the same occupied stretches. It bounds what a ray costs before the grid has
+    pruned (a capture whose rays cross a large box at a fine step) and changes nothing once
+    every ray keeps at most :math:`n_\max`. With ``generator`` the first kept sample is drawn at random among the
+    first k (training: each coarse sample stands for its k steps without bias); without it,
+    the middle one.
     """
     if origins.ndim != 2 or origins.shape[-1] != 3 or directions.shape != origins.shape:
         raise ValueError(f"march_rays: origins and directions must be (R, 3), got "
@@ -287,6 +298,8 @@ def march_rays(
         if grid is not None:
             mid = origins[sl, None] + directions[sl, None] * (0.5 * (t0 + t1))[..., None]
             keep &= grid.is_occupied(mid)
+        if max_samples is not None:
+            t0, t1, keep = _thin(t0, t1, keep, max_samples, generator)
         r_idx, s_idx = torch.nonzero(keep, as_tuple=True)
         starts.append(t0[r_idx, s_idx])
         ends.append(t1[r_idx, s_idx])
@@ -295,6 +308,25 @@ def march_rays(
         empty = origins.new_zeros(0)
         return PackedSamples(empty, empty, torch.zeros(0, dtype=torch.int64), n_rays)
     return PackedSamples(torch.cat(starts), torch.cat(ends), torch.cat(rays), n_rays)
+
+
+def _thin(t0: Tensor, t1: Tensor, keep: Tensor, max_samples: int,
+          generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`march_rays`'s ``max_samples`` on one chunk of rays: (r, n_steps) segment ends and
+    keep mask → the same with every k-th kept sample of each ray kept, widened to k steps."""
+    counts = keep.sum(dim=1, keepdim=True)  # (r, 1)
+    k = torch.div(counts + max_samples - 1, max_samples, rounding_mode="floor").clamp(min=1)
+    if bool((k == 1).all()):
+        return t0, t1, keep
+    rank = torch.cumsum(keep, dim=1) - 1  # position among the ray's kept samples
+    if generator is not None:
+        phase = (torch.rand(k.shape, generator=generator, device=k.device) * k).long()
+        phase = torch.minimum(phase, k - 1)
+    else:
+        phase = torch.div(k - 1, 2, rounding_mode="floor")
+    keep = keep & (torch.remainder(rank - phase, k) == 0)
+    mid, half = 0.5 * (t0 + t1), 0.5 * (t1 - t0) * k.to(t0.dtype)
+    return mid - half, mid + half, keep
 
 
 @torch.no_grad()
@@ -369,15 +401,19 @@ def render_packed(
     density_fn: DensityFn | None = None,
     background: Tensor | float | None = None,
     chunk: int = 32,
+    max_samples: int | None = None,
+    generator: torch.Generator | None = None,
 ) -> PackedRender:
     """March (skipping empty cells when ``grid`` is given), terminate early (when ``epsilon`` >
     0, evaluating densities without gradients through ``density_fn``, default
     ``field(x, d)[0]``), evaluate ``field(points, dirs) -> (sigma, rgb)`` on the remaining
     samples and composite them (:func:`~nerf_edu.render.packed.composite_packed`).
 
-    origins, directions: (R, 3); near, far: (R,).
+    origins, directions: (R, 3); near, far: (R,). ``max_samples``, ``generator``: the cap on
+    samples per ray of :func:`march_rays`.
     """
-    samples = march_rays(origins, directions, near, far, step_size, grid)
+    samples = march_rays(origins, directions, near, far, step_size, grid,
+                         max_samples=max_samples, generator=generator)
     dense = int(torch.ceil((far - near).clamp(min=0) / step_size).sum())
     marched = samples.n_samples
 

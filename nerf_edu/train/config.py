@@ -183,6 +183,11 @@ class TrainConfig(JsonConfig):
     # diagonal / 256), occupancy grid of grid_resolution^3 cells per cascade updated every
     # grid_every steps (switch: occupancy), early termination below T = epsilon (0 = off)
     step_size: float | None = None
+    # max_samples_per_ray: a ray that keeps more samples after the occupancy grid keeps every
+    # k-th, k steps wide (nerf_edu.render.occupancy.march_rays); None = auto: 128 on a capture
+    # with aabb_scale > 1 (before the grid prunes, the fox's rays cross ~580 steps), else off;
+    # 0 = off
+    max_samples_per_ray: int | None = None
     occupancy: bool = True
     grid_resolution: int = 32
     grid_every: int = 16
@@ -190,9 +195,17 @@ class TrainConfig(JsonConfig):
     # train on a random background colour per ray (needs RGBA images); None = on for ngp /
     # voxel when the images have alpha (instant-ngp), off for nerf
     random_background: bool | None = None
-    # optimisation
+    # optimisation. batch_samples: a budget of field evaluations per step instead of a fixed
+    # ray count — each step takes batch_samples / (samples per ray of the last step) rays, so
+    # the batch grows as the occupancy grid prunes (instant-ngp's target batch size); None =
+    # auto: 2^16 for ngp / voxel on a capture with aabb_scale > 1, else off; 0 = off (a fixed
+    # batch_rays, which is also the first step's batch). max_seconds: stop training at this
+    # many seconds (training and periodic evaluations), evaluate and save; the learning-rate
+    # schedule then follows the elapsed fraction of the time
     steps: int = 500
     batch_rays: int = 256
+    batch_samples: int | None = None
+    max_seconds: float | None = None
     lr: float = 5e-3
     lr_final: float = 5e-4
     seed: int = 0
@@ -200,6 +213,9 @@ class TrainConfig(JsonConfig):
     # evaluation, checkpoints, renders
     eval_every: int = 100
     eval_views: int = 2
+    # periodic evaluations render each held-out view at a pixel stride that keeps at most
+    # eval_pixels pixels (the final one, `nerf-edu eval` and `render` use every pixel)
+    eval_pixels: int = 16384
     checkpoint_every: int = 100
     keep_checkpoints: int = 2
     chunk_rays: int = 4096
@@ -218,7 +234,25 @@ class TrainConfig(JsonConfig):
         check_positive_ints(self, ("width", "depth", "n_coarse", "steps", "batch_rays",
                                    "eval_every", "eval_views", "checkpoint_every",
                                    "keep_checkpoints", "chunk_rays", "grid_resolution",
-                                   "grid_every"))
+                                   "grid_every", "eval_pixels"))
+        if self.batch_samples is not None and (
+            isinstance(self.batch_samples, bool) or not isinstance(self.batch_samples, int)
+            or self.batch_samples < 0
+        ):
+            raise ValueError(f"batch_samples: must be an integer >= 0 (0 = a fixed batch_rays, "
+                             f"null = auto), got {self.batch_samples!r}; use e.g. 65536")
+        if self.max_samples_per_ray is not None and (
+            isinstance(self.max_samples_per_ray, bool)
+            or not isinstance(self.max_samples_per_ray, int) or self.max_samples_per_ray < 0
+        ):
+            raise ValueError(f"max_samples_per_ray: must be an integer >= 0 (0 = no cap, null "
+                             f"= auto), got {self.max_samples_per_ray!r}; use e.g. 128")
+        if self.max_seconds is not None and (
+            isinstance(self.max_seconds, bool) or not isinstance(self.max_seconds, (int, float))
+            or not (math.isfinite(self.max_seconds) and self.max_seconds > 0)
+        ):
+            raise ValueError(f"max_seconds: must be a positive number of seconds (or null for "
+                             f"no limit), got {self.max_seconds!r}; use e.g. 600")
         check_scene_size("scene_size", self.scene_size)
         for name in ("n_fine", "n_frequencies", "seed", "sh_degree"):
             value = getattr(self, name)
@@ -329,6 +363,23 @@ class TrainConfig(JsonConfig):
     def samples_per_ray(self) -> int:
         """Points composited in the final image of each ray (coarse + fine)."""
         return self.n_coarse + self.n_fine
+
+    def samples_budget(self, aabb_scale: float = 1.0) -> int:
+        """Field evaluations per step that size the batch (0: a fixed ``batch_rays``):
+        ``batch_samples``, or when it is None 2^16 for the grid models on a scene with
+        ``aabb_scale`` > 1 (rays that cross cascades of mostly empty space, whose samples per
+        ray fall tenfold as the occupancy grid prunes), else 0."""
+        if self.batch_samples is not None:
+            return self.batch_samples
+        return 2**16 if self.model in GRID_FIELDS and aabb_scale > 1 else 0
+
+    def samples_cap(self, aabb_scale: float = 1.0) -> int | None:
+        """The grid models' cap on samples per ray (None: no cap): ``max_samples_per_ray``
+        (0: none), or when it is None 128 on a scene with ``aabb_scale`` > 1, else none."""
+        cap = self.max_samples_per_ray
+        if cap is None:
+            cap = 128 if aabb_scale > 1 else 0
+        return cap or None
 
     @property
     def method(self) -> str:

@@ -169,6 +169,12 @@ class GridModel(ModelSpec):
         return step_size(config, torch.stack([grid.lo[0], grid.hi[0]]).cpu())
 
     @staticmethod
+    def samples_cap(config: TrainConfig, fields: dict) -> int | None:
+        """:meth:`TrainConfig.samples_cap` of the scene (cascades beyond the first: its
+        aabb_scale is above 1)."""
+        return config.samples_cap(2.0 ** (fields["grid"].n_cascades - 1))
+
+    @staticmethod
     def skip_grid(config: TrainConfig, fields: dict):
         """The occupancy grid to march through, or None when the skip is switched off."""
         return fields["grid"] if config.occupancy else None
@@ -186,7 +192,8 @@ class GridModel(ModelSpec):
         out = render_packed(field, origins, directions, near, far,
                             step_size=self.step_size(config, fields),
                             grid=self.skip_grid(config, fields), epsilon=config.epsilon,
-                            density_fn=field.density, background=background)
+                            density_fn=field.density, background=background,
+                            max_samples=self.samples_cap(config, fields), generator=generator)
         return BatchRender((out.rgb,), out.samples_evaluated + out.samples_density,
                            out.samples_evaluated, out.samples_dense)
 
@@ -204,7 +211,8 @@ class GridModel(ModelSpec):
             near, far = ray_bounds(oc, dc, aabb, config.near_min)
             out = render_packed(field, oc, dc, near, far, step_size=dt, grid=grid,
                                 epsilon=config.epsilon, density_fn=field.density,
-                                background=background)
+                                background=background,
+                                max_samples=self.samples_cap(config, fields))
             parts.append(out.rgb)
             samples += out.samples_evaluated + out.samples_density
             evaluated += out.samples_evaluated

@@ -312,6 +312,8 @@ class StepGuard:
         self.log = log if log is not None else (lambda line: None)
         self.limit, self.min_batch, self.lr = limit, min(min_batch, int(batch_rays)), lr
         self.bad_in_row, self.skipped_steps, self.oom_steps = 0, 0, 0
+        #: the most rays that fitted in memory (a caller that resizes batches stays below it)
+        self.cap = 2**62
 
     def _last_good(self) -> str:
         ckpt = None if self.checkpoints is None else latest_checkpoint(self.checkpoints)
@@ -332,6 +334,7 @@ class StepGuard:
                                  f"per batch; stopped ({self._last_good()}); resume on a "
                                  "device with more memory or lower --batch-rays")
             self.batch_rays //= 2
+            self.cap = self.batch_rays
             self.log(f"step {step}: out of memory; retrying with --batch-rays {self.batch_rays}")
 
     def skipped(self, step: int, reason: str | None) -> None:

@@ -68,7 +68,11 @@ __all__ = [
 #: Options that may change when a run is resumed: bookkeeping, and the optimisation's batch
 #: and learning rate (what a NaN or out-of-memory stop asks to lower); not the model.
 RESUMABLE = {"steps", "device", "eval_every", "checkpoint_every", "keep_checkpoints",
-             "chunk_rays", "strict", "lr", "batch_rays"}
+             "chunk_rays", "strict", "lr", "batch_rays", "batch_samples", "max_seconds",
+             "eval_pixels", "eval_views"}
+
+#: Rays per step between these bounds when a samples budget sizes the batch.
+BUDGET_RAYS = (16, 2**16)
 
 
 class TrainError(ValueError):
@@ -120,43 +124,73 @@ def build_fields(config: TrainConfig, aabb: torch.Tensor, aabb_scale: float = 1.
         raise TrainError(f"field: {err}") from None
 
 
-def learning_rate(config: TrainConfig, step: int) -> float:
-    r"""Exponential decay :math:`\eta_s = \eta_0 (\eta_f/\eta_0)^{s/S}` (NeRF's schedule)."""
-    return config.lr * (config.lr_final / config.lr) ** (min(step, config.steps) / config.steps)
+def learning_rate(config: TrainConfig, step: int, seconds: float = 0.0) -> float:
+    r"""Exponential decay :math:`\eta = \eta_0 (\eta_f/\eta_0)^{p}` (NeRF's schedule), with
+    :math:`p = s/S` the fraction of the steps done — or, with a time budget
+    (``max_seconds``), the larger of that and the fraction of the seconds spent."""
+    done = min(step, config.steps) / config.steps
+    if config.max_seconds is not None:
+        done = max(done, min(1.0, seconds / config.max_seconds))
+    return config.lr * (config.lr_final / config.lr) ** done
+
+
+def next_batch_rays(budget: int, samples: int, rays: int) -> int:
+    """Rays of the next step under a budget of ``budget`` field evaluations, from the last
+    step's ``samples`` over its ``rays`` (within :data:`BUDGET_RAYS`)."""
+    per_ray = samples / max(rays, 1)
+    want = BUDGET_RAYS[1] if per_ray <= 0 else int(budget / per_ray)
+    return max(BUDGET_RAYS[0], min(BUDGET_RAYS[1], want))
+
+
+def pixel_stride(height: int, width: int, max_pixels: int | None) -> int:
+    """The smallest stride s with ⌈H/s⌉·⌈W/s⌉ <= ``max_pixels`` (1 when None)."""
+    s = 1
+    while max_pixels is not None and math.ceil(height / s) * math.ceil(width / s) > max_pixels:
+        s += 1
+    return s
 
 
 @torch.no_grad()
 def evaluate(
     fields: dict, image_set, aabb: torch.Tensor, config: TrainConfig, *,
     views: int | None = None, background: torch.Tensor | None = None,
-    device: torch.device | str = "cpu",
+    device: torch.device | str = "cpu", max_pixels: int | None = None,
 ) -> dict:
     """Render the first ``views`` images of ``image_set`` (all when None) deterministically and
     compare with the ground truth: ``{"psnr", "ssim", "mse", "views", "seconds", "images",
-    "samples", "skipped_fraction"}`` (mean PSNR and SSIM over the views; ``images`` the
-    rendered (H, W, 3) tensors; ``samples`` field evaluations per view)."""
+    "samples", "skipped_fraction", "stride"}`` (mean PSNR and SSIM over the views; ``images``
+    the rendered (H, W, 3) tensors; ``samples`` field evaluations per view). ``max_pixels``:
+    render every s-th pixel of every s-th row, s the smallest stride that keeps at most that
+    many (:func:`pixel_stride`; the periodic evaluations during training), and compare with
+    the same pixels of the ground truth."""
     device = torch.device(device)
     spec = model_spec(config.model)
     n = len(image_set) if views is None else min(views, len(image_set))
     psnrs, ssims, mses, images = [], [], [], []
     samples = evaluated = dense = 0
     bg = None if background is None else background.to(device)
+    stride = 1
     with Stopwatch() as sw:
         for i in range(n):
             origins, directions = image_set.rays(i)
+            target = image_set.images[i]
+            stride = pixel_stride(*target.shape[:2], max_pixels)
+            if stride > 1:
+                origins, directions = origins[::stride, ::stride], directions[::stride, ::stride]
+                target = target[::stride, ::stride]
             out = spec.render_image(config, fields, origins.to(device), directions.to(device),
                                     aabb.to(device), background=bg)
             samples += out["samples"]
             evaluated += out["samples_evaluated"]
             dense += out["samples_dense"]
-            rgb, target = out["rgb"].cpu(), image_set.images[i]
+            rgb = out["rgb"].cpu()
             images.append(rgb)
             psnrs.append(psnr(rgb, target))
             ssims.append(ssim(rgb, target))
             mses.append(torch.mean((rgb.double() - target.double()) ** 2).item())
     return {"psnr": float(np.mean(psnrs)), "ssim": float(np.mean(ssims)),
             "mse": float(np.mean(mses)), "views": n, "seconds": sw.seconds, "images": images,
-            "samples": samples / max(n, 1),
+            "samples": samples / max(n, 1), "stride": stride,
             "skipped_fraction": skipped_fraction(evaluated, dense)}
 
 
@@ -233,9 +267,17 @@ def train(
     optimizer = spec.optimizer(config, fields)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     start, train_seconds, history = 0, 0.0, []
+    # what max_seconds counts: training steps and periodic evaluations
+    elapsed = 0.0
+    # a budget of field evaluations per step sizes the batch (0: a fixed batch_rays)
+    budget = config.samples_budget(data.aabb_scale)
+    batch_rays = config.batch_rays
     if state is not None:
         restore(state, ckpt, fields, optimizer, generator)
         start, train_seconds = int(state["step"]), float(state["train_seconds"])
+        elapsed = float(state.get("elapsed_seconds", train_seconds))
+        if budget:
+            batch_rays = int(state.get("batch_rays", batch_rays))
         history = [r for r in _read_history(run_dir) if r.get("step", 0) <= start]
     aabb, background = data.aabb.to(device), data.background.to(device)
     origins, directions, colors = (x.to(device) for x in data.train.all_rays())
@@ -258,7 +300,7 @@ def train(
         return batch, loss.item(), take_step(loss, optimizer)
 
     checkpoints = None if run_dir is None else run_dir / "checkpoints"
-    guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=TrainError, log=log,
+    guard = StepGuard(batch_rays, checkpoints=checkpoints, error=TrainError, log=log,
                       lr=config.lr)
     with lock_run_dir(run_dir, TrainError, new_run=not resume):
         if run_dir is not None and not resume:  # only once data and model built: no empty runs
@@ -268,32 +310,44 @@ def train(
         bar = progress(range(start + 1, config.steps + 1), desc=config.method,
                        disable=not show_progress, initial=start, total=config.steps)
         for step in bar:
-            if until is not None and step > until:
+            if until is not None and step > until or (config.max_seconds is not None
+                                                      and elapsed >= config.max_seconds):
                 break
             with Stopwatch() as sw:
                 for group in optimizer.param_groups:
-                    group["lr"] = learning_rate(config, step)
+                    group["lr"] = learning_rate(config, step, elapsed)
                 # the model's own bookkeeping (grid models: refresh the occupancy grid)
                 spec.before_step(config, fields, step, generator)
                 # one step; out of memory: the guard halves the batch and tries again
                 batch, loss_value, skipped = guard.run(step, one_step)
             guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
+            if budget:  # the next batch: as many rays as the budget buys at this step's rate
+                guard.batch_rays = min(guard.cap, next_batch_rays(budget, batch.samples,
+                                                                  guard.batch_rays))
             train_seconds += sw.seconds
+            elapsed += sw.seconds
             seconds_since += sw.seconds
             samples_since += batch.samples
             evaluated_since += batch.samples_evaluated
             dense_since += batch.samples_dense
+            # the last step: the planned count, or the time budget spent
+            last = step == config.steps or (config.max_seconds is not None
+                                            and elapsed >= config.max_seconds)
 
-            # log: evaluate held-out views, write metrics, renders and a checkpoint
-            if step % config.eval_every == 0 or step == config.steps:
+            # log: evaluate held-out views (periodic ones at a pixel stride, the last at full
+            # size), write metrics, renders and a checkpoint
+            if step % config.eval_every == 0 or last:
                 ev = evaluate(fields, data.val, aabb, config, views=config.eval_views,
-                              background=background, device=device)
+                              background=background, device=device,
+                              max_pixels=None if last else config.eval_pixels)
+                elapsed += ev["seconds"]
                 rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"],
                              ssim=ev["ssim"], step=step,
                              loss=loss_value if math.isfinite(loss_value) else None,
                              split="val", views=ev["views"], samples=batch.samples,
                              samples_per_second=samples_since / max(seconds_since, 1e-12),
-                             eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
+                             eval_seconds=ev["seconds"], eval_stride=ev["stride"],
+                             elapsed_seconds=elapsed, batch_rays=guard.batch_rays,
                              skipped_steps=guard.skipped_steps,
                              skipped_fraction=skipped_fraction(evaluated_since, dense_since),
                              **spec.log_stats(config, fields))
@@ -305,13 +359,18 @@ def train(
                         f"  SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
                 if run_dir is not None:
                     write_png(run_dir / "renders" / f"step_{step:07d}.png",
-                              torch.cat([ev["images"][0], data.val.images[0]], dim=1))
-            if run_dir is not None and (step % config.checkpoint_every == 0
-                                        or step == config.steps):
+                              torch.cat([ev["images"][0],
+                                         data.val.images[0][::ev["stride"], ::ev["stride"]]],
+                                        dim=1))
+            if run_dir is not None and (step % config.checkpoint_every == 0 or last):
                 save_checkpoint(checkpoints, step, snapshot(fields, optimizer, generator,
-                                                            train_seconds, config),
+                                                            train_seconds, config,
+                                                            elapsed_seconds=elapsed,
+                                                            batch_rays=guard.batch_rays),
                                 keep=config.keep_checkpoints)
                 _write_metrics(run_dir, history)
+            if last:
+                break
         bar.close()
         _write_metrics(run_dir, history)
     return TrainResult(config, history, fields, run_dir, data, train_seconds)
