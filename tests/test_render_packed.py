@@ -116,9 +116,13 @@ def test_properties(kernel_path, seed):
     assert bool((out.opacity <= 1).all())
     trans = packed_transmittance(sigma, t1 - t0, rays, n_rays)
     # the reference path computes T exactly as packed_transmittance does; the fused kernel sums
-    # the optical depths in its own loop (a few ulp apart)
-    tol = 0 if kernel_path == "reference" else 4e-16
-    torch.testing.assert_close(trans, out.transmittance, rtol=tol, atol=0)
+    # the optical depths in its own loop and takes its own exp: T = exp(-τ) with τ a few ulp
+    # apart, i.e. a relative difference of a few ulp times (1 + τ)
+    if kernel_path == "reference":
+        torch.testing.assert_close(trans, out.transmittance, rtol=0, atol=0)
+    else:
+        tau, diff = -torch.log(trans), (out.transmittance - trans).abs()
+        assert bool(((diff == 0) | (diff <= 8e-16 * (1 + tau) * trans)).all())
     info = pack_info(rays, n_rays)
     later = info.position > 0
     assert bool((trans[later] <= trans[torch.nonzero(later).flatten() - 1]).all())

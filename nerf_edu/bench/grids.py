@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from nerf_edu import kernels
 from nerf_edu.fields import HashGrid, NeRFField, NGPField, VoxelField, VoxelGrid
 from nerf_edu.fields.hashgrid import HASH_IMPLEMENTATIONS
 from nerf_edu.instrument import Report, Stopwatch, measure, progress, record
@@ -33,7 +34,6 @@ __all__ = [
     "FIG2_MODELS",
     "NGP_HASH",
     "bench_fig2",
-    "bench_fox",
     "bench_log2t",
     "bench_voxel_vs_mlp",
     "bench_collisions",
@@ -62,15 +62,19 @@ NGP_HASH = {"otype": "HashGrid", "n_levels": 16, "n_features_per_level": 2,
 
 def bench_encoding_speed(n_points: int = 2**16, repeats: int = 3,
                          config: Mapping[str, Any] = NGP_HASH) -> list[dict]:
-    """Samples/s of the hash encoding's forward and forward+backward per implementation (and
-    of a 128³×4 dense grid), all measured in this one run; ``speedup`` is relative to plain
-    autograd."""
+    """Samples/s of the hash encoding's forward and forward+backward per implementation — the
+    fused CPU kernel (where it could be built), the torch reference ``scatter`` (the default
+    before the kernel, and on CUDA), plain autograd, ``embedding_bag`` — and of a 128³×4 dense
+    grid, all measured in this one run; ``speedup_vs_autograd`` and ``speedup_vs_scatter`` are
+    the time ratios to those two."""
     gen = torch.Generator().manual_seed(0)
     points = torch.rand(n_points, 3, generator=gen)
     upstream = torch.randn(n_points, config["n_levels"] * config["n_features_per_level"],
                            generator=gen)
+    # "auto" is "fused" where it applies; the fused kernel has dense gradients only
     variants = [(impl, sparse) for impl in HASH_IMPLEMENTATIONS for sparse in (False, True)
-                if not (impl == "autograd" and sparse)]
+                if impl != "auto" and not (impl in ("autograd", "fused") and sparse)
+                and (impl != "fused" or kernels.available())]
     encoders: list[tuple[str, torch.nn.Module]] = [
         (f"hash {impl}{' sparse-grad' if sparse else ''}",
          HashGrid.from_config(config, implementation=impl, sparse_grad=sparse))
@@ -98,9 +102,11 @@ def bench_encoding_speed(n_points: int = 2**16, repeats: int = 3,
                               params=sum(p.numel() for p in enc.parameters())))
     for mode in ("fwd", "fwd+bwd"):
         base = next(r for r in out if r["method"] == f"hash autograd {mode}")
+        scatter = next(r for r in out if r["method"] == f"hash scatter {mode}")
         for r in out:
             if r["mode"] == mode:
                 r["speedup_vs_autograd"] = base["seconds"] / r["seconds"]
+                r["speedup_vs_scatter"] = scatter["seconds"] / r["seconds"]
     return out
 
 
@@ -211,7 +217,8 @@ def fit_steps(
     query field → composite → MSE → Adam step; the grid is updated every ``grid_every`` steps
     (over all cells during its first 256 steps, instant-ngp's warm-up). Evaluates PSNR on
     ``eval_views`` held-out views every ``eval_every`` steps (and at the end); returns one
-    record per evaluation with ``seconds`` (training time only), ``steps``, ``psnr``,
+    record per evaluation with ``seconds`` (training time only; ``cpu_seconds`` the CPU time the
+    process spent in those steps, all threads), ``steps``, ``psnr``,
     ``samples`` per ray and ``params``.
 
     ``aabb_scale`` > 1 (a real capture such as the fox) gives the occupancy grid instant-ngp's
@@ -242,7 +249,7 @@ def fit_steps(
     density = _density_fn(field)
     params = sum(p.numel() for p in field.parameters())
     eval_every = eval_every or steps
-    seconds, samples_since, rays_since = 0.0, 0, 0
+    seconds, cpu_seconds, samples_since, rays_since = 0.0, 0.0, 0, 0
     for step in progress(range(1, steps + 1), desc=method, disable=not show_progress):
         with Stopwatch() as sw:
             if grid is not None and (step - 1) % grid_every == 0:
@@ -256,6 +263,7 @@ def fit_steps(
             loss.backward()
             optimizer.step()
         seconds += sw.seconds
+        cpu_seconds += sw.cpu_seconds
         samples_since += out.samples_evaluated
         rays_since += batch_rays
         if step % eval_every == 0 or step == steps:
@@ -269,7 +277,8 @@ def fit_steps(
             field.train()
             samples = samples_since / max(1, rays_since)
             samples_since = rays_since = 0
-            yield record(method, seconds=seconds, psnr=float(sum(scores) / len(scores)),
+            yield record(method, seconds=seconds, cpu_seconds=cpu_seconds,
+                         psnr=float(sum(scores) / len(scores)),
                          steps=step, params=params, kind="fit", samples=samples,
                          loss=loss.item(), fraction_occupied=(
                              grid.fraction_occupied() if grid is not None else 1.0))
@@ -338,6 +347,7 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None
     for name in dict.fromkeys(r["method"] for r in out):
         hist = [r for r in out if r["method"] == name]
         hist[-1]["time_to_frequency_psnr"] = time_to_reach(hist, target)
+        hist[-1]["cpu_time_to_frequency_psnr"] = time_to_reach(hist, target, key="cpu_seconds")
         hist[-1]["steps_to_frequency_psnr"] = time_to_reach(hist, target, key="steps")
     return out
 
@@ -395,49 +405,6 @@ def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None) -
             for rec, field, log2 in zip(finals, fields, log2_sizes, strict=True)]
 
 
-def fox_path():
-    """``../shared/data/fox`` next to the project (or ``$NERF_EDU_SHARED_DATA/fox``), or None."""
-    import os
-    from pathlib import Path
-
-    root = Path(os.environ.get("NERF_EDU_SHARED_DATA",
-                               Path(__file__).resolve().parents[2].parent / "shared" / "data"))
-    return root / "fox" if (root / "fox" / "transforms.json").is_file() else None
-
-
-def bench_fox(fast: bool = False, steps: int | None = None) -> list[dict]:
-    """The real fox capture (instant-ngp form, aabb_scale 4 → 3 cascades) at a reduced
-    resolution on the CPU: the hash field against NeRF's MLP (Chapter 3's field) through the
-    same renderer, held-out PSNR against training seconds (``kind="fox"``). Empty when the
-    data is absent."""
-    import warnings
-
-    from nerf_edu.data import load_transforms
-    from nerf_edu.train import TrainConfig
-
-    path = fox_path()
-    if path is None:
-        return []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the capture lists 67 frames and ships 50 images
-        data = load_transforms(path, downscale=16 if fast else 8)
-    steps = steps or (30 if fast else 400)
-    diag = float((data.aabb[1] - data.aabb[0]).norm())
-    out = []
-    for name, kind, cfg, lr in (
-        ("fox hash T=2^17", *FIG2_MODELS["hash T=2^17"], 1e-2),
-        ("fox NeRF MLP", "nerf", TrainConfig().field_config(), 5e-3),
-    ):
-        field = build_model(kind, cfg, data.aabb)
-        hist = fit_field(field, data, steps=steps, method=name, lr=lr, aabb_scale=4,
-                         step_size=diag / 256, batch_rays=256 if fast else 1024,
-                         eval_every=max(1, steps // 3))
-        for r in hist:
-            r["kind"] = "fox"
-        out += hist
-    return out
-
-
 # --------------------------------------------------------------------------------------------
 # run / plot
 # --------------------------------------------------------------------------------------------
@@ -452,14 +419,13 @@ def run(fast: bool = False) -> Report:
     report.extend(bench_memory())
     report.extend(bench_fig2(fast))
     report.extend(bench_log2t(fast))
-    report.extend(bench_fox(fast))
     report.notes.append("speed: samples/s on this machine's CPU threads; ratios from one run")
     return report
 
 
 def plot(report: Report, path=None):
     """Five panels: encoding samples/s, collisions per level against T, memory against
-    resolution, PSNR against training seconds (Fig. 2), and on the fox when it is present."""
+    resolution, and Fig. 2: PSNR against training seconds and against CPU seconds."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 5, figsize=(26, 4.6))
@@ -503,15 +469,14 @@ def plot(report: Report, path=None):
     axes[3].set_ylabel("held-out PSNR [dB]")
     axes[3].set_title("Fig. 2 on the built-in scene")
     axes[3].legend(fontsize=7)
-    fox = report.where(kind="fox")
-    if fox:
-        plot_fits(fox, axes[4], x="seconds", title="fox capture (reduced resolution, CPU)")
-    else:
-        axes[4].text(0.5, 0.5, "../shared/data/fox absent", ha="center",
-                     transform=axes[4].transAxes)
-        axes[4].set_title("fox capture")
-        axes[4].set_xlabel("training time [s]")
-        axes[4].set_ylabel("held-out PSNR [dB]")
+    for name in dict.fromkeys(r["method"] for r in fits):
+        rows = [r for r in fits if r["method"] == name]
+        axes[4].plot([r["cpu_seconds"] for r in rows], [r["psnr"] for r in rows], "o-", ms=3,
+                     label=name)
+    axes[4].set_xlabel("CPU time of the training steps [s] (all threads)")
+    axes[4].set_ylabel("held-out PSNR [dB]")
+    axes[4].set_title("Fig. 2 against CPU time (robust to other load)")
+    axes[4].legend(fontsize=7)
     from matplotlib.ticker import NullFormatter
 
     for ax in axes:
@@ -533,7 +498,8 @@ def plot_fits(records: list[dict], ax=None, x: str = "seconds", title: str | Non
         rows = [r for r in records if r["method"] == name]
         ax.plot([r[x] for r in rows], [r["psnr"] for r in rows], "o-", ms=3,
                 label=f"{name} ({rows[-1]['params'] / 1e3:.0f}k params)")
-    ax.set_xlabel({"seconds": "training time [s]", "steps": "training steps [count]"}.get(x, x))
+    ax.set_xlabel({"seconds": "training time [s]", "steps": "training steps [count]",
+                   "cpu_seconds": "CPU time of the training steps [s] (all threads)"}.get(x, x))
     ax.set_ylabel("held-out PSNR [dB]")
     ax.set_title(title or f"PSNR against {x}")
     ax.grid(True, alpha=0.3)

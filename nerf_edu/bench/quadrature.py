@@ -8,8 +8,9 @@ Studies (the ``study`` field of each record):
 - ``order``: the fitted order beside the theoretical one;
 - ``split``: the error split into its optical-depth and colour parts;
 - ``stability`` / ``gradient`` / ``stability_demo``: log-space vs the naive cumprod form;
-- ``speed``: rays per second of composite (forward, forward+backward) beside the cumprod form and
-  a per-ray Python loop, and as a fraction of the memory bandwidth measured in the same run;
+- ``speed``: rays per second of composite (forward, forward+backward), the fused CPU kernel and the
+  torch reference, beside the cumprod form and a per-ray Python loop, each against the time of
+  moving its minimal bytes at the memory bandwidth measured in the same run (``vs_bound``);
 - ``termination``: early ray termination on a scene with an opaque sphere.
 
 ``run(fast=True)`` runs the same code with smaller batches.
@@ -22,6 +23,7 @@ import math
 import numpy as np
 import torch
 
+from nerf_edu import kernels
 from nerf_edu.instrument import Report, Stopwatch, fit_order, measure, progress, record
 from nerf_edu.render import composite, march, pixel_rays, ray_aabb, stratified_samples
 from nerf_edu.render.quadrature import (
@@ -42,8 +44,8 @@ from nerf_edu.render.stability import (
 )
 
 COLUMNS = ["study", "problem", "method", "n", "samples", "error", "seconds", "order", "theory",
-           "dtype", "sigma", "delta", "passed", "rays_per_s", "ratio", "fraction", "epsilon",
-           "bound"]
+           "dtype", "sigma", "delta", "passed", "rays_per_s", "ratio", "fraction", "vs_bound",
+           "vs_proxy", "epsilon", "bound"]
 
 #: segments per ray in the convergence study (the same in fast mode: errors are cheap)
 N_SEGMENTS = [2**k for k in range(2, 14)]
@@ -152,25 +154,46 @@ def _bandwidth(nbytes: int) -> float:
     return 2 * src.numel() * 4 / timing.min
 
 
+#: Bytes per sample (float32) that any compositing must move at least. Forward: read σ, δ and
+#: the colour (5 floats), write the weight and T (2). Forward+backward adds the backward pass:
+#: read σ, δ, colour, weight and T again (7), write ∂L/∂σ and ∂L/∂c (4).
+TRAFFIC = {"forward": 4 * 7, "forward+backward": 4 * 18}
+
+
+def _add_proxy(samples: int) -> float:
+    """Seconds of ``torch.add(a, b)`` on tensors of 5 floats per sample: it reads 40 and writes
+    20 bytes per sample into a fresh tensor, about what compositing moves forward and backward —
+    the yardstick of an ordinary, memory-bound torch operation, measured in this run."""
+    a = torch.rand(5 * samples)
+    b = torch.rand(5 * samples)
+    return measure(torch.add, a, b, repeats=10, warmup=2, min_seconds=0.2).min
+
+
 def speed(fast: bool = False) -> list[dict]:
-    """Rays per second of composite beside the cumprod form and a per-ray Python loop."""
+    """Rays per second of composite — the fused CPU kernel and the torch reference — beside the
+    cumprod form and a per-ray Python loop, and each against two yardsticks measured in the
+    same run: ``bound`` = time of a tensor copy into existing memory that moves the bytes of
+    :data:`TRAFFIC` (1 would be a kernel that only moves its data once), ``vs_bound`` = time /
+    bound; ``proxy`` = a memory-bound torch operation of the same size (:func:`_add_proxy`),
+    ``vs_proxy`` = time / proxy."""
     rays = 2**12 if fast else 2**16
     loop_rays = 64 if fast else 256
     out = []
     g = torch.Generator().manual_seed(0)
+    forms = [("reference", lambda s, c, d: composite(s, c, d, implementation="reference")),
+             ("cumprod", composite_cumprod)]
+    if kernels.available():
+        forms.insert(0, ("fused", lambda s, c, d: composite(s, c, d, implementation="fused")))
     for n in (64, 256):
         sigma = torch.rand(rays, n, generator=g) * 5
         color = torch.rand(rays, n, 3, generator=g)
         deltas = torch.rand(rays, n, generator=g) * 0.05
-        # what any implementation must at least move: read sigma, deltas, colour (5 floats)
-        # and write weights, transmittance (2 floats) per sample, plus the pixel
-        traffic = 4 * rays * (7 * n + 3)
         bandwidth = _bandwidth(4 * rays * 5 * n)
+        proxy = _add_proxy(rays * n)
         results = {}
-        for form, fn in (("log_space", composite), ("cumprod", composite_cumprod)):
+        for form, fn in forms:
             fwd = measure(lambda fn=fn, s=sigma, c=color, d=deltas: fn(s, c, d),
-                          repeats=5, warmup=1,
-                          min_seconds=0.2)
+                          repeats=5, warmup=1, min_seconds=0.2)
             s_g, c_g = sigma.clone().requires_grad_(), color.clone().requires_grad_()
 
             def fwd_bwd(fn=fn, s_g=s_g, c_g=c_g, d=deltas):
@@ -182,21 +205,29 @@ def speed(fast: bool = False) -> list[dict]:
         with Stopwatch() as sw:
             composite_python_loop(sigma[:loop_rays], color[:loop_rays], deltas[:loop_rays])
         loop_seconds = sw.seconds * rays / loop_rays
-        base = results["log_space"][0]
+        base = results["reference"][0]
         for form, (fwd_s, both_s) in results.items():
             for mode, sec in (("forward", fwd_s), ("forward+backward", both_s)):
+                bound = TRAFFIC[mode] * rays * n / bandwidth
                 out.append(record(f"{form} {mode}", seconds=sec, study="speed", n=n, rays=rays,
                                   samples=rays * n, rays_per_s=rays / sec, ratio=sec / base,
-                                  fraction=(traffic / sec) / bandwidth if mode == "forward"
-                                  else None, bandwidth_gb_s=bandwidth / 1e9))
+                                  bound=bound, vs_bound=sec / bound, proxy=proxy,
+                                  vs_proxy=sec / proxy, fraction=bound / sec,
+                                  bandwidth_gb_s=bandwidth / 1e9))
         out.append(record("python_loop forward", seconds=loop_seconds, study="speed", n=n,
                           rays=rays, samples=rays * n, rays_per_s=rays / loop_seconds,
                           ratio=loop_seconds / base, bandwidth_gb_s=bandwidth / 1e9,
                           note=f"timed on {loop_rays} rays, scaled to {rays}"))
-        out.append(record("tensor copy", seconds=4 * rays * 5 * n * 2 / bandwidth,
-                          study="speed", n=n, rays=rays, samples=rays * n,
-                          bandwidth_gb_s=bandwidth / 1e9,
-                          note="copy of sigma+deltas+colour's bytes: the bandwidth reference"))
+        for mode in ("forward", "forward+backward"):
+            out.append(record(f"bandwidth bound {mode}", study="speed", n=n, rays=rays,
+                              seconds=TRAFFIC[mode] * rays * n / bandwidth, samples=rays * n,
+                              bandwidth_gb_s=bandwidth / 1e9,
+                              note=f"a tensor copy of {TRAFFIC[mode]} B per sample, timed in "
+                                   "this run"))
+        out.append(record("torch.add proxy", study="speed", n=n, rays=rays, seconds=proxy,
+                          samples=rays * n, bandwidth_gb_s=bandwidth / 1e9,
+                          note="torch.add of two 5-float-per-sample tensors (60 B per sample), "
+                               "into a fresh tensor"))
     return out
 
 

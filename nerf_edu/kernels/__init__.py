@@ -32,6 +32,7 @@ True
 from __future__ import annotations
 
 import os
+import platform as _platform
 import sys
 import threading
 import warnings
@@ -54,6 +55,35 @@ def _disabled() -> bool:
     return os.environ.get(ENV, "1").strip().lower() in {"0", "false", "no", "off"}
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            line = next((x for x in f if x.startswith("flags")), "")
+    except OSError:
+        return set()
+    return set(line.split(":", 1)[-1].split())
+
+
+def _attempts() -> list[tuple[str, list[str], list[str]]]:
+    """The builds to try, best first: ``(name, compiler flags, linker flags)``. OpenMP
+    (at::parallel_for over the threads torch uses) and, on x86-64 Linux, glibc's vector maths
+    (libmvec: the compositing's exp / expm1 on 2–8 samples at once), with AVX2 where this CPU
+    has it (a build of its own name, so that a cache shared with an older CPU never loads it);
+    then without libmvec; then without OpenMP (one thread)."""
+    # -ffp-contract=off: no fused multiply-adds the source does not write, so the hash
+    # encoding's forward stays bitwise equal to the torch reference's
+    base = ["-O3", "-ffp-contract=off"]
+    attempts = [("nerf_edu_kernels_omp", base + ["-fopenmp"], ["-fopenmp"]),
+                ("nerf_edu_kernels_serial", base, [])]
+    if sys.platform.startswith("linux") and _platform.machine() in ("x86_64", "AMD64"):
+        mvec = base + ["-fopenmp", "-fno-math-errno", "-DNERF_EDU_LIBMVEC"]
+        attempts.insert(0, ("nerf_edu_kernels", mvec, ["-fopenmp", "-lmvec"]))
+        if {"avx2", "fma"} <= _cpu_flags():
+            attempts.insert(0, ("nerf_edu_kernels_avx2", mvec + ["-mavx2", "-mfma"],
+                                ["-fopenmp", "-lmvec"]))
+    return attempts
+
+
 def _build():
     from torch.utils.cpp_extension import load
 
@@ -65,14 +95,11 @@ def _build():
     except ImportError:
         pass
     errors = []
-    # OpenMP (at::parallel_for over the threads torch uses) where the compiler has it, else
-    # one thread per kernel
-    for flags in (["-O3", "-fopenmp"], ["-O3"]):
+    attempts = _attempts()
+    for name, cflags, ldflags in attempts:
         try:
-            return load(name="nerf_edu_kernels" + ("" if "-fopenmp" in flags else "_serial"),
-                        sources=[str(_SOURCE)], extra_cflags=flags,
-                        extra_ldflags=["-fopenmp"] if "-fopenmp" in flags else [],
-                        verbose=False)
+            return load(name=name, sources=[str(_SOURCE)], extra_cflags=cflags,
+                        extra_ldflags=ldflags, verbose=False)
         except Exception as err:  # noqa: BLE001 - a compiler's failure is reported, not raised
             errors.append(" ".join(str(err).split())[:160] or type(err).__name__)
     raise RuntimeError(errors[-1])
@@ -103,7 +130,7 @@ def _is_cached() -> bool:
     from torch.utils.cpp_extension import _get_build_directory
 
     try:
-        build = Path(_get_build_directory("nerf_edu_kernels", verbose=False))
+        build = Path(_get_build_directory(_attempts()[0][0], verbose=False))
     except Exception:  # noqa: BLE001
         return False
     return any(build.glob("*.so")) or any(build.glob("*.pyd"))
@@ -199,6 +226,8 @@ def _(sigma, color, deltas, t, first, background):
 def _composite_setup(ctx, inputs, output):
     sigma, color, deltas, t, first, background = inputs
     _, _, _, weights, trans, residual = output
+    # outputs the loss does not use arrive as None, not as zero tensors of the samples' size
+    ctx.set_materialize_grads(False)
     ctx.save_for_backward(sigma, color, deltas, t, first, background, weights, trans,
                           residual)
 
@@ -211,11 +240,16 @@ def _composite_backward(ctx, g_rgb, g_opacity, g_depth, g_weights, g_trans, g_re
     def grad(g, shape):
         return torch.zeros(shape, dtype=sigma.dtype) if g is None else g.contiguous()
 
+    def grad_or_empty(g):  # per-sample gradients: an empty tensor stands for zeros
+        return sigma.new_zeros(0) if g is None else g.contiguous()
+
+    need_deltas, need_t = ctx.needs_input_grad[2], ctx.needs_input_grad[3]
     d_sigma, d_color, d_deltas, d_t, d_bg = extension().composite_backward(
         grad(g_rgb, (r, color.shape[1])), grad(g_opacity, (r,)), grad(g_depth, (r,)),
-        grad(g_weights, sigma.shape), grad(g_trans, sigma.shape), sigma, color, deltas, t,
-        first, background, weights, trans, residual)
-    return (d_sigma, d_color, d_deltas, d_t if t.numel() else None, None,
+        grad_or_empty(g_weights), grad_or_empty(g_trans), sigma, color, deltas, t,
+        first, background, weights, trans, residual, need_deltas, need_t)
+    return (d_sigma, d_color, d_deltas if need_deltas else None,
+            d_t if need_t and t.numel() else None, None,
             d_bg if background.numel() else None)
 
 

@@ -275,9 +275,9 @@ def march_rays(
     :math:`\sum\delta` over the ray changes by less than k steps): a k-times coarser
     quadrature of the same occupied stretches. It bounds what a ray costs before the grid has
     pruned (a capture whose rays cross a large box at a fine step) and changes nothing once
-    every ray keeps at most :math:`n_\max`. With ``generator`` the first kept sample is drawn at random among the
-    first k (training: each coarse sample stands for its k steps without bias); without it,
-    the middle one.
+    every ray keeps at most :math:`n_\max`. With ``generator`` the first kept sample is drawn
+    at random among the first k (training: each coarse sample stands for its k steps without
+    bias); without it, the middle one.
     """
     if origins.ndim != 2 or origins.shape[-1] != 3 or directions.shape != origins.shape:
         raise ValueError(f"march_rays: origins and directions must be (R, 3), got "

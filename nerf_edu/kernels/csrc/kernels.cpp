@@ -15,6 +15,32 @@
 
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
+
+// The compositing kernels evaluate exp and expm1 on whole rays in `omp simd` loops. glibc's
+// vector math library (libmvec) has SIMD versions of both, but <math.h> announces them only
+// under -ffast-math, which would also let the compiler assume there is no inf or NaN. These
+// declarations announce them without it (x86-64 glibc; elsewhere the loops call the scalar
+// functions). The build defines NERF_EDU_LIBMVEC where it links libmvec.
+#if defined(NERF_EDU_LIBMVEC) && defined(__x86_64__) && defined(__GLIBC__) && defined(_OPENMP)
+extern "C" {
+#pragma omp declare simd notinbranch
+double exp(double) noexcept;
+#pragma omp declare simd notinbranch
+double expm1(double) noexcept;
+#pragma omp declare simd notinbranch
+float expf(float) noexcept;
+#pragma omp declare simd notinbranch
+float expm1f(float) noexcept;
+}
+#endif
+
+namespace {
+inline double vexp(double x) { return exp(x); }
+inline float vexp(float x) { return expf(x); }
+inline double vexpm1(double x) { return expm1(x); }
+inline float vexpm1(float x) { return expm1f(x); }
+}  // namespace
 
 namespace {
 
@@ -32,23 +58,36 @@ inline void cell(scalar_t x, scalar_t n, int64_t& base, scalar_t& frac) {
   frac = pos - b;
 }
 
-// Row of corner c (offset (c & 1, c >> 1 & 1, c >> 2 & 1)) of the cell at (i0, i1, i2).
-inline int64_t corner_row(int c, int64_t i0, int64_t i1, int64_t i2, bool dense, int64_t n1,
-                          uint32_t mask) {
-  const int64_t v0 = i0 + (c & 1), v1 = i1 + ((c >> 1) & 1), v2 = i2 + ((c >> 2) & 1);
-  if (dense) return v0 + n1 * (v1 + n1 * v2);
-  const uint32_t h = static_cast<uint32_t>(v0) ^ (static_cast<uint32_t>(v1) * kPrime1) ^
-                     (static_cast<uint32_t>(v2) * kPrime2);
-  return static_cast<int64_t>(h & mask);
-}
-
-// The reference's weight of corner c: (w_z * w_y) * w_x with w = 1 - f or f.
+// The 8 corners of the cell of point xp at one level: their table rows (relative to the level's
+// first row) and trilinear weights, the reference's numbers — rows v0 + n1 (v1 + n1 v2) on a
+// dense level, (v0 ^ v1 P1 ^ v2 P2) mod 2^32 & (T - 1) on a hashed one; weights
+// (w_z w_y) w_x with w = 1 - f or f — with each axis's two values computed once, not per corner.
 template <typename scalar_t>
-inline scalar_t corner_weight(int c, scalar_t f0, scalar_t f1, scalar_t f2) {
-  const scalar_t wx = (c & 1) ? f0 : scalar_t(1) - f0;
-  const scalar_t wy = ((c >> 1) & 1) ? f1 : scalar_t(1) - f1;
-  const scalar_t wz = ((c >> 2) & 1) ? f2 : scalar_t(1) - f2;
-  return (wz * wy) * wx;
+inline void corners8(const scalar_t* xp, scalar_t n, bool dense, int64_t n1, uint32_t mask,
+                     int64_t* rows, scalar_t* w) {
+  int64_t i0, i1, i2;
+  scalar_t f0, f1, f2;
+  cell(xp[0], n, i0, f0);
+  cell(xp[1], n, i1, f1);
+  cell(xp[2], n, i2, f2);
+  if (dense) {
+    const int64_t n2 = n1 * n1;
+    const int64_t bx[2] = {i0, i0 + 1}, by[2] = {n1 * i1, n1 * (i1 + 1)},
+                  bz[2] = {n2 * i2, n2 * (i2 + 1)};
+    for (int c = 0; c < 8; ++c) rows[c] = bx[c & 1] + by[(c >> 1) & 1] + bz[(c >> 2) & 1];
+  } else {
+    const uint32_t hx[2] = {static_cast<uint32_t>(i0), static_cast<uint32_t>(i0 + 1)};
+    const uint32_t hy[2] = {static_cast<uint32_t>(i1) * kPrime1,
+                            static_cast<uint32_t>(i1 + 1) * kPrime1};
+    const uint32_t hz[2] = {static_cast<uint32_t>(i2) * kPrime2,
+                            static_cast<uint32_t>(i2 + 1) * kPrime2};
+    for (int c = 0; c < 8; ++c)
+      rows[c] = static_cast<int64_t>((hx[c & 1] ^ hy[(c >> 1) & 1] ^ hz[(c >> 2) & 1]) & mask);
+  }
+  const scalar_t wx[2] = {scalar_t(1) - f0, f0}, wy[2] = {scalar_t(1) - f1, f1},
+                 wz[2] = {scalar_t(1) - f2, f2};
+  const scalar_t wzy[4] = {wz[0] * wy[0], wz[0] * wy[1], wz[1] * wy[0], wz[1] * wy[1]};
+  for (int c = 0; c < 8; ++c) w[c] = wzy[c >> 1] * wx[c & 1];
 }
 
 void check_hash_inputs(const torch::Tensor& points, const torch::Tensor& table,
@@ -102,28 +141,25 @@ torch::Tensor hash_encode_forward(torch::Tensor points, torch::Tensor table,
       const bool dn = dns[l];
       at::parallel_for(0, P, 2048, [&](int64_t begin, int64_t end) {
         for (int64_t p = begin; p < end; ++p) {
-          int64_t i0, i1, i2;
-          scalar_t f0, f1, f2;
-          cell(x[3 * p], n, i0, f0);
-          cell(x[3 * p + 1], n, i1, f1);
-          cell(x[3 * p + 2], n, i2, f2);
+          int64_t rows[8];
+          scalar_t w[8];
+          corners8(x + 3 * p, n, dn, n1, mask, rows, w);
           scalar_t* dst = o + p * L * F + l * F;
+          const scalar_t* level = tab + F * base_row;
           if (F == 2) {
             scalar_t a0 = 0, a1 = 0;
             for (int c = 0; c < 8; ++c) {
-              const scalar_t w = corner_weight(c, f0, f1, f2);
-              const scalar_t* row = tab + 2 * (base_row + corner_row(c, i0, i1, i2, dn, n1, mask));
-              a0 += w * row[0];
-              a1 += w * row[1];
+              const scalar_t* row = level + 2 * rows[c];
+              a0 += w[c] * row[0];
+              a1 += w[c] * row[1];
             }
             dst[0] = a0;
             dst[1] = a1;
           } else {
             for (int64_t f = 0; f < F; ++f) dst[f] = 0;
             for (int c = 0; c < 8; ++c) {
-              const scalar_t w = corner_weight(c, f0, f1, f2);
-              const scalar_t* row = tab + F * (base_row + corner_row(c, i0, i1, i2, dn, n1, mask));
-              for (int64_t f = 0; f < F; ++f) dst[f] += w * row[f];
+              const scalar_t* row = level + F * rows[c];
+              for (int64_t f = 0; f < F; ++f) dst[f] += w[c] * row[f];
             }
           }
         }
@@ -151,23 +187,33 @@ torch::Tensor hash_encode_backward(torch::Tensor points, torch::Tensor grad_out,
     const scalar_t* x = points.data_ptr<scalar_t>();
     const scalar_t* go = g.data_ptr<scalar_t>();
     scalar_t* gt = grad_table.data_ptr<scalar_t>();
-    // whole levels per thread: levels own disjoint rows, so no two threads add to one row
+    // whole levels per thread: levels own disjoint rows, so no two threads add to one row.
+    // The coarse (dense, small) levels are cheap and the fine (hashed) ones dear, so the
+    // threads' contiguous ranges run over the levels in the order 0, L-1, 1, L-2, ...
     at::parallel_for(0, L, 1, [&](int64_t lbegin, int64_t lend) {
-      for (int64_t l = lbegin; l < lend; ++l) {
+      for (int64_t j = lbegin; j < lend; ++j) {
+        const int64_t l = (j % 2 == 0) ? j / 2 : L - 1 - j / 2;
         const scalar_t n = static_cast<scalar_t>(res[l]);
         const int64_t n1 = res[l] + 1, base_row = off[l];
         const bool dn = dns[l];
+        scalar_t* level = gt + F * base_row;
         for (int64_t p = 0; p < P; ++p) {
-          int64_t i0, i1, i2;
-          scalar_t f0, f1, f2;
-          cell(x[3 * p], n, i0, f0);
-          cell(x[3 * p + 1], n, i1, f1);
-          cell(x[3 * p + 2], n, i2, f2);
+          int64_t rows[8];
+          scalar_t w[8];
+          corners8(x + 3 * p, n, dn, n1, mask, rows, w);
           const scalar_t* src = go + p * L * F + l * F;
-          for (int c = 0; c < 8; ++c) {
-            const scalar_t w = corner_weight(c, f0, f1, f2);
-            scalar_t* row = gt + F * (base_row + corner_row(c, i0, i1, i2, dn, n1, mask));
-            for (int64_t f = 0; f < F; ++f) row[f] += w * src[f];
+          if (F == 2) {
+            const scalar_t g0 = src[0], g1 = src[1];
+            for (int c = 0; c < 8; ++c) {
+              scalar_t* row = level + 2 * rows[c];
+              row[0] += w[c] * g0;
+              row[1] += w[c] * g1;
+            }
+          } else {
+            for (int c = 0; c < 8; ++c) {
+              scalar_t* row = level + F * rows[c];
+              for (int64_t f = 0; f < F; ++f) row[f] += w[c] * src[f];
+            }
           }
         }
       }
@@ -214,31 +260,55 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor sigma, torch::Tensor 
     scalar_t *out = rgb.data_ptr<scalar_t>(), *op = opacity.data_ptr<scalar_t>();
     scalar_t *dp = depth.data_ptr<scalar_t>(), *w = weights.data_ptr<scalar_t>();
     scalar_t *tr = trans.data_ptr<scalar_t>(), *res = residual.data_ptr<scalar_t>();
-    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        scalar_t* dst = out + r * C;
-        for (int64_t k = 0; k < C; ++k) dst[k] = 0;
-        scalar_t tau_sum = 0, d = 0;
-        for (int64_t i = fst[r]; i < fst[r + 1]; ++i) {
-          const scalar_t tau = s[i] * dl[i];
-          const scalar_t T = std::exp(-tau_sum);
-          const scalar_t wi = T * -std::expm1(-tau);
-          tr[i] = T;
-          w[i] = wi;
-          for (int64_t k = 0; k < C; ++k) dst[k] += wi * c[i * C + k];
-          if (has_t) d += wi * tt[i];
-          tau_sum += tau;
+    // the colour's channel count as a compile-time constant for RGB (unrolled loops)
+    auto body = [&](auto channels) {
+      constexpr int64_t kC = decltype(channels)::value;
+      const int64_t CC = kC ? kC : C;
+      at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+        for (int64_t r = begin; r < end; ++r) {
+          const int64_t b = fst[r], e = fst[r + 1];
+          // 1. the optical depth in front of each sample, a running sum (kept, never
+          //    subtracted from), parked in tr
+          scalar_t tau_sum = 0;
+          for (int64_t i = b; i < e; ++i) {
+            tr[i] = tau_sum;
+            tau_sum += s[i] * dl[i];
+          }
+          // 2. T_i = exp(-that) and w_i = T_i (-expm1(-tau_i)), vectorised over the ray
+          _Pragma("omp simd")
+          for (int64_t i = b; i < e; ++i) {
+            const scalar_t T = vexp(-tr[i]);
+            tr[i] = T;
+            w[i] = T * -vexpm1(-(s[i] * dl[i]));
+          }
+          // 3. the pixel: sum of w_i c_i (and w_i t_i), then what is left of the background
+          scalar_t* dst = out + r * CC;
+          scalar_t d = 0;
+          if constexpr (kC > 0) {  // in registers
+            scalar_t acc[kC > 0 ? kC : 1] = {};
+            for (int64_t i = b; i < e; ++i)
+              for (int64_t k = 0; k < kC; ++k) acc[k] += w[i] * c[i * kC + k];
+            for (int64_t k = 0; k < kC; ++k) dst[k] = acc[k];
+          } else {
+            for (int64_t k = 0; k < CC; ++k) dst[k] = 0;
+            for (int64_t i = b; i < e; ++i)
+              for (int64_t k = 0; k < CC; ++k) dst[k] += w[i] * c[i * CC + k];
+          }
+          if (has_t)
+            for (int64_t i = b; i < e; ++i) d += w[i] * tt[i];
+          const scalar_t TN = std::exp(-tau_sum);
+          res[r] = TN;
+          if (has_bg) {
+            const scalar_t* bgr = bg_per_ray ? bg + r * CC : bg;
+            for (int64_t k = 0; k < CC; ++k) dst[k] += TN * bgr[k];
+          }
+          op[r] = -std::expm1(-tau_sum);
+          dp[r] = d;
         }
-        const scalar_t TN = std::exp(-tau_sum);
-        res[r] = TN;
-        if (has_bg) {
-          const scalar_t* b = bg_per_ray ? bg + r * C : bg;
-          for (int64_t k = 0; k < C; ++k) dst[k] += TN * b[k];
-        }
-        op[r] = -std::expm1(-tau_sum);
-        dp[r] = d;
-      }
-    });
+      });
+    };
+    if (C == 3) body(std::integral_constant<int64_t, 3>{});
+    else body(std::integral_constant<int64_t, 0>{});
   });
   return {rgb, opacity, depth, weights, trans, residual};
 }
@@ -252,21 +322,25 @@ std::vector<torch::Tensor> composite_backward(
     torch::Tensor g_rgb, torch::Tensor g_opacity, torch::Tensor g_depth, torch::Tensor g_weights,
     torch::Tensor g_trans, torch::Tensor sigma, torch::Tensor color, torch::Tensor deltas,
     torch::Tensor t, torch::Tensor first, torch::Tensor background, torch::Tensor weights,
-    torch::Tensor trans, torch::Tensor residual) {
+    torch::Tensor trans, torch::Tensor residual, bool need_deltas, bool need_t) {
   check_composite_inputs("composite_backward", {g_rgb, g_opacity, g_depth, g_weights, g_trans,
                          sigma, color, deltas, t, background, weights, trans, residual},
                          sigma, first);
   const int64_t R = first.size(0) - 1, C = color.size(1);
-  auto d_sigma = torch::empty_like(sigma), d_color = torch::empty_like(color);
-  auto d_deltas = torch::empty_like(sigma);
   const bool has_bg = background.numel() > 0, has_t = t.numel() > 0;
   const bool bg_per_ray = has_bg && background.dim() == 2;
-  auto d_t = has_t ? torch::empty_like(sigma) : torch::empty({0}, sigma.options());
+  // gradients nobody asked for are neither read (empty g_weights / g_trans: zero) nor written
+  const bool has_gw = g_weights.numel() > 0, has_gT = g_trans.numel() > 0;
+  need_t = need_t && has_t;
+  auto d_sigma = torch::empty_like(sigma), d_color = torch::empty_like(color);
+  auto d_deltas = need_deltas ? torch::empty_like(sigma) : torch::empty({0}, sigma.options());
+  auto d_t = need_t ? torch::empty_like(sigma) : torch::empty({0}, sigma.options());
   auto d_bg_rays = torch::zeros({has_bg ? R : 0, C}, sigma.options());
   AT_DISPATCH_FLOATING_TYPES(sigma.scalar_type(), "composite_backward", [&] {
     const scalar_t *gr = g_rgb.data_ptr<scalar_t>(), *go = g_opacity.data_ptr<scalar_t>();
-    const scalar_t *gd = g_depth.data_ptr<scalar_t>(), *gw = g_weights.data_ptr<scalar_t>();
-    const scalar_t* gT = g_trans.data_ptr<scalar_t>();
+    const scalar_t* gd = g_depth.data_ptr<scalar_t>();
+    const scalar_t* gw = has_gw ? g_weights.data_ptr<scalar_t>() : nullptr;
+    const scalar_t* gT = has_gT ? g_trans.data_ptr<scalar_t>() : nullptr;
     const scalar_t *s = sigma.data_ptr<scalar_t>(), *c = color.data_ptr<scalar_t>();
     const scalar_t* dl = deltas.data_ptr<scalar_t>();
     const scalar_t* tt = has_t ? t.data_ptr<scalar_t>() : nullptr;
@@ -275,39 +349,54 @@ std::vector<torch::Tensor> composite_backward(
     const scalar_t *w = weights.data_ptr<scalar_t>(), *tr = trans.data_ptr<scalar_t>();
     const scalar_t* res = residual.data_ptr<scalar_t>();
     scalar_t *ds = d_sigma.data_ptr<scalar_t>(), *dc = d_color.data_ptr<scalar_t>();
-    scalar_t* ddl = d_deltas.data_ptr<scalar_t>();
-    scalar_t* dt = has_t ? d_t.data_ptr<scalar_t>() : nullptr;
+    scalar_t* ddl = need_deltas ? d_deltas.data_ptr<scalar_t>() : nullptr;
+    scalar_t* dt = need_t ? d_t.data_ptr<scalar_t>() : nullptr;
     scalar_t* dbg = has_bg ? d_bg_rays.data_ptr<scalar_t>() : nullptr;
-    at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const scalar_t* g = gr + r * C;
-        const scalar_t TN = res[r];
-        scalar_t g_bg = 0;
-        if (has_bg) {
-          const scalar_t* b = bg_per_ray ? bg + r * C : bg;
-          for (int64_t k = 0; k < C; ++k) {
-            g_bg += g[k] * b[k];
-            dbg[r * C + k] = TN * g[k];
+    // the colour's channel count as a compile-time constant for RGB (unrolled loops)
+    auto body = [&](auto channels) {
+      constexpr int64_t kC = decltype(channels)::value;
+      const int64_t CC = kC ? kC : C;
+      at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+        for (int64_t r = begin; r < end; ++r) {
+          const scalar_t* g = gr + r * CC;
+          const scalar_t TN = res[r];
+          scalar_t g_bg = 0;
+          if (has_bg) {
+            const scalar_t* b = bg_per_ray ? bg + r * CC : bg;
+            for (int64_t k = 0; k < CC; ++k) {
+              g_bg += g[k] * b[k];
+              dbg[r * CC + k] = TN * g[k];
+            }
+          }
+          const scalar_t tail = TN * go[r] - TN * g_bg;
+          const int64_t b = fst[r], e = fst[r + 1];
+          const scalar_t gdr = has_t ? gd[r] : scalar_t(0);
+          // what each sample's own weight is worth, g . c_i + g_w_i + g_depth t_i (parked in ds)
+          for (int64_t i = b; i < e; ++i) {
+            scalar_t gc = 0;
+            for (int64_t k = 0; k < CC; ++k) {
+              gc += g[k] * c[i * CC + k];
+              dc[i * CC + k] = w[i] * g[k];
+            }
+            ds[i] = gc + (has_gw ? gw[i] : scalar_t(0)) + (has_t ? gdr * tt[i] : scalar_t(0));
+          }
+          // back to front; T_{i+1} is the forward pass's own (the next sample's T, or T_N)
+          scalar_t after = 0;  // A_i
+          scalar_t T_next = TN;
+          for (int64_t i = e - 1; i >= b; --i) {
+            const scalar_t own = ds[i];
+            const scalar_t d_tau = T_next * own - after + tail;
+            ds[i] = d_tau * dl[i];
+            if (need_deltas) ddl[i] = d_tau * s[i];
+            if (need_t) dt[i] = w[i] * gdr;
+            after += w[i] * own + (has_gT ? tr[i] * gT[i] : scalar_t(0));
+            T_next = tr[i];
           }
         }
-        const scalar_t tail = TN * go[r] - TN * g_bg;
-        scalar_t after = 0;  // A_i
-        for (int64_t i = fst[r + 1] - 1; i >= fst[r]; --i) {
-          scalar_t gc = 0;
-          for (int64_t k = 0; k < C; ++k) {
-            gc += g[k] * c[i * C + k];
-            dc[i * C + k] = w[i] * g[k];
-          }
-          const scalar_t own = gc + gw[i] + (has_t ? gd[r] * tt[i] : scalar_t(0));
-          const scalar_t T_next = tr[i] * std::exp(-s[i] * dl[i]);  // T_{i+1}
-          const scalar_t d_tau = T_next * own - after + tail;
-          ds[i] = d_tau * dl[i];
-          ddl[i] = d_tau * s[i];
-          if (has_t) dt[i] = w[i] * gd[r];
-          after += w[i] * own + tr[i] * gT[i];
-        }
-      }
-    });
+      });
+    };
+    if (C == 3) body(std::integral_constant<int64_t, 3>{});
+    else body(std::integral_constant<int64_t, 0>{});
   });
   torch::Tensor d_bg;
   if (!has_bg) d_bg = torch::empty({0}, sigma.options());
