@@ -13,6 +13,7 @@ parts:
       - file: chapters/07_head_avatars
   - caption: Reference
     chapters:
+      - file: architecture
       - file: modules
       - file: glossary
       - file: bibliography

@@ -1,4 +1,4 @@
-"""The ``nerf-edu`` command line (see DESIGN.md, "CLI contract").
+"""The ``nerf-edu`` command line (``book/architecture.md`` says what each part it calls holds).
 
 Errors a user can fix (bad input, unknown names) are printed as one line on stderr with exit
 status 2, never as a Python traceback.
@@ -151,6 +151,7 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from nerf_edu.train import TrainConfig, TrainError, train
+    from nerf_edu.train.models import check_model
     from nerf_edu.train.runs import read_run_config
 
     _one_line_warnings()
@@ -185,6 +186,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.resume and (out / "config.json").is_file():
             base = read_run_config(TrainConfig, out, TrainError).to_dict()
         config = TrainConfig.from_dict({**base, **given})
+        check_model(config)  # a field config the field rejects, before any data is read
     except ValueError as err:  # an option with an unusable value: name it as on the command line
         name, _, rest = str(err).partition(":")
         message = f"--{name.replace('_', '-')}:{rest}" if name in given else str(err)

@@ -43,6 +43,7 @@ __all__ = [
     "measure",
     "progress",
     "record",
+    "source",
     "sweep",
     "work_precision_plot",
 ]
@@ -61,6 +62,38 @@ def fast_mode(default: bool = False) -> bool:
     if value is None:
         return default
     return value.strip().lower() in {"1", "true", "yes", "on"}
+
+
+def source(obj: Any, start: str | None = None, stop: str | None = None) -> str:
+    """The library's own code of ``obj`` (a function, method or class) as it is on disk, for a
+    chapter to print under the derivation it implements — read, never copied, so the text
+    cannot drift from the code. ``start``: begin at the first line containing this text (e.g.
+    skip the argument checks); ``stop``: end before the first later line containing it. The
+    lines are dedented.
+
+    >>> print(source(fast_mode, start="value =", stop="return value"))
+    value = os.environ.get(FAST_ENV)
+    if value is None:
+        return default
+    """
+    import inspect
+    import textwrap
+
+    lines = inspect.getsource(obj).splitlines()
+    first = 0
+    if start is not None:
+        hits = [i for i, line in enumerate(lines) if start in line]
+        if not hits:
+            raise ValueError(f"source: {start!r} is not in the code of {obj.__qualname__}")
+        first = hits[0]
+    last = len(lines)
+    if stop is not None:
+        hits = [i for i, line in enumerate(lines) if stop in line and i > first]
+        if not hits:
+            raise ValueError(f"source: {stop!r} is not in the code of {obj.__qualname__} "
+                             f"after {start!r}")
+        last = hits[0]
+    return textwrap.dedent("\n".join(lines[first:last])).rstrip()
 
 
 def progress(iterable: Iterable | None = None, **kwargs: Any):

@@ -10,8 +10,8 @@ everything under the case's folder (datasets, run folder, working folder) is com
 after. Cases marked ``loader`` break a file the trainer never reads (depth, segmentation), so
 they call :func:`nerf_edu.avatar.insta.load_insta` directly.
 
-The table (:data:`CASES`) is also what ``/work/tmp-notes/make_bad_inputs_table.py`` runs to list
-each case with the message it gets.
+The table (:data:`CASES`) lists each case with the message it must get, so it doubles as the
+documentation of the messages.
 """
 
 from __future__ import annotations

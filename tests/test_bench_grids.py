@@ -32,13 +32,18 @@ def test_one_job_interleaved_is_fit_field(data):
 
 
 def test_interleaved_jobs_each_train_their_steps(data):
-    jobs = [(build_model("voxel", VOXEL, data.aabb), _kw("voxel")),
+    jobs = [(build_model("voxel", VOXEL, data.aabb), {**_kw("voxel"), "steps": 12}),
             (build_model("ngp", HASH, data.aabb), {**_kw("hash"), "steps": 9})]
     out = fit_interleaved(jobs, data)
-    assert [(r["method"], r["steps"]) for r in out] == [("voxel", 3), ("voxel", 6), ("hash", 3),
-                                                        ("hash", 6), ("hash", 9)]
-    assert all(r["seconds"] > 0 and r["psnr"] > 0 for r in out)
-    again = fit_interleaved([(build_model("voxel", VOXEL, data.aabb), _kw("voxel")),
+    assert [(r["method"], r["steps"]) for r in out] == [
+        ("voxel", 3), ("voxel", 6), ("voxel", 9), ("voxel", 12), ("hash", 3), ("hash", 6),
+        ("hash", 9)]
+    assert all(r["seconds"] > 0 and r["cpu_seconds"] > 0 for r in out)
+    for name in ("voxel", "hash"):  # each fit learns: held-out PSNR up by half a dB or more
+        psnrs = [r["psnr"] for r in out if r["method"] == name]
+        assert psnrs[-1] > psnrs[0] + 0.5, (name, psnrs)
+    again = fit_interleaved([(build_model("voxel", VOXEL, data.aabb),
+                              {**_kw("voxel"), "steps": 12}),
                              (build_model("ngp", HASH, data.aabb), {**_kw("hash"), "steps": 9})],
                             data)
     assert [r["psnr"] for r in again] == [r["psnr"] for r in out]  # deterministic

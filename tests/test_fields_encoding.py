@@ -27,7 +27,8 @@ def test_frequency_out_dim(L, in_dim, include_input, variant):
             FrequencyEncoding(L, include_input, variant=variant, in_dim=in_dim)
         return
     enc = FrequencyEncoding(L, include_input, variant=variant, in_dim=in_dim)
-    assert enc.out_dim == in_dim * (int(include_input) + 2 * L)
+    per_coordinate = 2 * L if variant == "nerf" else 4 * L  # the seed: 2L frequencies, in pairs
+    assert enc.out_dim == in_dim * (int(include_input) + per_coordinate)
     out = enc(torch.rand(4, 3, in_dim))
     assert out.shape == (4, 3, enc.out_dim)
 
@@ -60,11 +61,12 @@ def test_official_code_scale_one():
 
 
 def test_seed_variant_values():
-    # entry j = 0..2L-1 uses 2^j, no π, sin for even j and cos for odd j
+    # the lecture's γ(p) = (sin(2^0 p), cos(2^0 p), ..., sin(2^{2L-1} p), cos(2^{2L-1} p)):
+    # sine and cosine in pairs at each frequency 2^k, k = 0..2L-1, no π: 4L numbers
     p = torch.tensor([0.5], dtype=torch.float64)
     enc = FrequencyEncoding(2, variant="seed", in_dim=1)
-    assert enc.scale == 1.0
-    expected = [0.5, math.sin(0.5), math.cos(1.0), math.sin(2.0), math.cos(4.0)]
+    assert enc.scale == 1.0 and enc.out_dim == 1 + 4 * 2
+    expected = [0.5] + [f(2.0**k * 0.5) for k in range(4) for f in (math.sin, math.cos)]
     torch.testing.assert_close(enc(p), torch.tensor(expected, dtype=torch.float64), atol=1e-15,
                                rtol=0)
     assert float(FrequencyEncoding(10, variant="seed").frequencies.max()) == 2.0**19

@@ -80,11 +80,6 @@ def _continuous_integral(edges, sigma, color, background):
     the continuous equation (no use of the discrete formula)."""
     edges = [mpmath.mpf(e) for e in edges]
 
-    def piece(t):
-        i = max(0, min(len(sigma) - 1, int(np.searchsorted(np.array(edges, float), float(t),
-                                                            side="right")) - 1))
-        return i
-
     def tau_of(t):  # ∫_0^t σ, exact for the piecewise-constant density
         total = mpmath.mpf(0)
         for i, s in enumerate(sigma):
@@ -102,7 +97,10 @@ def _continuous_integral(edges, sigma, color, background):
             value += mpmath.quad(f, [edges[i], edges[i + 1]])
         value += mpmath.exp(-tau_of(edges[-1])) * background[ch]
         out.append(float(value))
-    assert piece(edges[0]) == 0
+    # the quadrature itself is checked: ∫ T σ dt over the ray is the opacity 1 - T(L), exactly
+    absorbed = mpmath.fsum(mpmath.quad(lambda t, i=i: mpmath.exp(-tau_of(t)) * sigma[i],
+                                       [edges[i], edges[i + 1]]) for i in range(len(sigma)))
+    assert abs(absorbed - (1 - mpmath.exp(-tau_of(edges[-1])))) < mpmath.mpf(10) ** -25
     return np.array(out)
 
 

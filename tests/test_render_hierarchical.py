@@ -183,3 +183,17 @@ def test_properties(widths, data, n, dtype, deterministic, seed):
         idx = idx.clamp(0, m - 1)
         inside = (t.double() > bins.double()[idx]) & (t.double() < bins.double()[idx + 1])
         assert (w[idx][inside] > 0).all()
+
+
+def test_float32_quantile_that_rounds_to_one_stays_in_the_support():
+    """In float32 the sorted uniforms S_k / S_{n+1} round to exactly 1.0 for about 4e-3 of the
+    rays at n = 20 000. Such a u used to be placed at bins[M-1], the left edge of the last bin,
+    even when the last bins carry no weight: outside the support of the pdf."""
+    gen = torch.Generator().manual_seed(0)
+    rays, m, n, empty = 2048, 32, 20_000, 6
+    bins = torch.linspace(2.0, 6.0, m + 1).expand(rays, m + 1)
+    weights = torch.rand(rays, m, generator=gen) + 0.1
+    weights[:, -empty:] = 0.0  # the pdf's support ends at bins[m - empty]
+    t = sample_pdf(bins, weights, n, generator=gen)
+    end = bins[:, m - empty]
+    assert bool((t <= end[:, None]).all()), int((t > end[:, None]).any(-1).sum())

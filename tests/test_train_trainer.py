@@ -56,7 +56,7 @@ def test_resume_is_bit_identical(scene, tmp_path):
     sa = load_checkpoint(latest_checkpoint(tmp_path / "a" / "checkpoints"))
     sb = load_checkpoint(latest_checkpoint(tmp_path / "b" / "checkpoints"))
     assert torch.equal(sa["generator"], sb["generator"]) and sa["step"] == sb["step"] == 12
-    # the run folder has what DESIGN.md promises
+    # the run folder holds what the trainer's docstring lists
     metrics = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert [r["step"] for r in metrics["records"]] == [6, 12]
     assert TrainConfig.from_json(tmp_path / "b" / "config.json") == cfg

@@ -299,7 +299,7 @@ def _expression_deltas(p: np.ndarray, on_skin: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _noise(p: np.ndarray, rng: np.random.Generator, n: int, scale: float) -> np.ndarray:
+def wave_noise(p: np.ndarray, rng: np.random.Generator, n: int, scale: float) -> np.ndarray:
     """Smooth seeded noise with unit variance: a sum of n random plane waves of wavelength
     about ``scale`` metres."""
     omega = rng.normal(size=(n, 3)) * (2 * np.pi / scale)
@@ -314,7 +314,7 @@ def _skin_albedo(p: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, n
     tone = rng.uniform(0.75, 1.0)
     skin = np.array([0.86, 0.63, 0.50]) * tone
     c = np.tile(skin, (len(p), 1))
-    c *= (1 + 0.06 * _noise(p, rng, 48, 0.02) + 0.03 * _noise(p, rng, 48, 0.006))[:, None]
+    c *= (1 + 0.06 * wave_noise(p, rng, 48, 0.02) + 0.03 * wave_noise(p, rng, 48, 0.006))[:, None]
     front = _smoothstep(0.02, 0.06, z)
     blush = 0.35 * _gauss(ax, y, 0.045, -0.035, 0.012, 0.012) * front
     c = c * (1 - blush[:, None]) + blush[:, None] * np.array([0.85, 0.42, 0.40]) * tone
@@ -325,7 +325,7 @@ def _skin_albedo(p: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, n
     lips = lip_shape * (np.abs(y - MOUTH_Y) < 0.0115) * front
     nostril = _gauss(ax, y, 0.0085, -0.039, 0.0025, 0.0018) * front
     c = c * (1 - 0.7 * nostril[:, None])
-    lip_colour = np.array([0.70, 0.25, 0.28]) * (1 + 0.05 * _noise(p, rng, 16, 0.004))[:, None]
+    lip_colour = np.array([0.70, 0.25, 0.28]) * (1 + 0.05 * wave_noise(p, rng, 16, 0.004))[:, None]
     c = np.where(lips[:, None] > 0.5, lip_colour, c)
     mouth = lip_shape * (np.abs(y - MOUTH_Y) < 0.0036) * front
     c = np.where(mouth[:, None] > 0.5, np.array([0.22, 0.05, 0.06]), c)
@@ -336,7 +336,7 @@ def _skin_albedo(p: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, n
     c = np.where(brow[:, None], hair_colour * 0.9, c)
     # Hair with strands (noise stretched along y).
     stretched = p * np.array([1.0, 0.15, 1.0])
-    strands = 1 + 0.25 * _noise(stretched, rng, 64, 0.004)
+    strands = 1 + 0.25 * wave_noise(stretched, rng, 64, 0.004)
     hair = _sigmoid(_hair_line(p) / 0.0015)
     c = c * (1 - hair[:, None]) + hair[:, None] * hair_colour * strands[:, None]
     return np.clip(c, 0, 1), (lips > 0.5) & (hair < 0.5)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nerf_edu.avatar.head import HeadModel, _noise
+from nerf_edu.avatar.head import HeadModel, wave_noise
 from nerf_edu.data.errors import DatasetError
 
 __all__ = ["DEFAULT_REGIONS", "load_ict_model", "make_ict_scene"]
@@ -80,7 +80,7 @@ def _ict_albedo(v, deltas, names, triangles, region, regions, seed) -> np.ndarra
     rng = np.random.default_rng(seed)
     skin = np.array([0.84, 0.62, 0.50]) * rng.uniform(0.8, 1.0)
     c = np.tile(skin, (len(v), 1))
-    c *= (1 + 0.06 * _noise(v, rng, 48, 0.02) + 0.03 * _noise(v, rng, 48, 0.006))[:, None]
+    c *= (1 + 0.06 * wave_noise(v, rng, 48, 0.02) + 0.03 * wave_noise(v, rng, 48, 0.006))[:, None]
     k = {n: i for i, n in enumerate(names)}
 
     def moved(name):
@@ -95,7 +95,7 @@ def _ict_albedo(v, deltas, names, triangles, region, regions, seed) -> np.ndarra
     # Hair: above the forehead and on the back of the cranium.
     top, front = v[:, 1].max(), v[:, 2].max()
     hair = (v[:, 1] > top - 0.055) | ((v[:, 2] < front - 0.10) & (v[:, 1] > top - 0.13))
-    strands = 1 + 0.25 * _noise(v * [1.0, 0.15, 1.0], rng, 64, 0.004)
+    strands = 1 + 0.25 * wave_noise(v * [1.0, 0.15, 1.0], rng, 64, 0.004)
     c[hair] = hair_colour * strands[hair, None]
     # Eyes: iris and pupil around each eyeball's most forward direction.
     for name in ("eyeball_left", "eyeball_right"):

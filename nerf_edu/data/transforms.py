@@ -40,6 +40,7 @@ from nerf_edu.data.errors import DatasetError, DatasetWarning, where
 
 __all__ = [
     "BACKGROUNDS",
+    "background_colour",
     "Camera",
     "Dataset",
     "ImageSet",
@@ -512,7 +513,9 @@ def _camera(
     return cam
 
 
-def _background(background) -> np.ndarray:
+def background_colour(background) -> np.ndarray:
+    """The (3,) float32 colour of a ``background`` option: ``"white"``, ``"black"`` or an
+    (r, g, b) triple in [0, 1]; a ValueError names the option and the choices otherwise."""
     if isinstance(background, str):
         if background not in BACKGROUNDS:
             raise ValueError(
@@ -661,7 +664,7 @@ def load_transforms(
         math.isfinite(downscale) and downscale >= 1
     ):
         raise ValueError(f"downscale: must be a number >= 1, got {downscale!r}")
-    bg = _background(background)
+    bg = background_colour(background)
 
     parsed, forms, missing, first = {}, {}, [], None
     for split, path in files.items():

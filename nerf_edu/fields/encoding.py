@@ -57,22 +57,22 @@ class FrequencyEncoding(nn.Module):
     with :math:`s = \pi` in the paper {cite}`mildenhall2020nerf` and :math:`s = 1` in the
     authors' released code (``freq_bands = 2.**torch.linspace(0., L-1, L)``, no π).
 
-    variant ``"seed"`` (the seed lecture): the 2L entries of γ are numbered
-    :math:`j = 0 \dots 2L-1` and entry *j* uses the frequency :math:`2^j`, without π,
-    alternating sine and cosine:
+    variant ``"seed"`` (the seed lecture): sine and cosine in pairs at the same frequency
+    :math:`2^k`, without π, for :math:`k = 0 \dots 2L-1`:
 
     .. math::
-        \gamma_\text{seed}(p) = \bigl(p,\ \sin(2^0 p), \cos(2^1 p), \sin(2^2 p), \dots,
-                                \cos(2^{2L-1} p)\bigr).
+        \gamma_\text{seed}(p) = \bigl(p,\ \sin(2^0 p), \cos(2^0 p), \dots,
+                                \sin(2^{2L-1} p), \cos(2^{2L-1} p)\bigr).
 
-    It has the paper's width (2L numbers per coordinate) but frequencies up to
-    :math:`2^{2L-1}` — for L = 10 that is 2^19 ≈ 5·10^5 radians per unit, far above what any
-    image or scene sampled at a few hundred points per unit can hold (Chapter 3 measures it).
+    That is 2L frequencies and 4L numbers per coordinate — twice the paper's width — reaching
+    :math:`2^{2L-1}`: for L = 10, 2^19 ≈ 5·10^5 radians per unit, far above what any image or
+    scene sampled at a few hundred points per unit can hold (Chapter 3 measures it).
     ``scale`` multiplies every frequency in both variants (default: π for ``"nerf"``, 1 for
     ``"seed"``, as each is written).
 
     Layout (as NeRF's code): ``[p, sin(f_0 p), cos(f_0 p), sin(f_1 p), ...]`` where each entry is
-    a block of D numbers, one per input coordinate. ``out_dim = D·(include_input + 2L)``.
+    a block of D numbers, one per input coordinate. ``out_dim = D·(include_input + 2L)`` for
+    ``"nerf"``, ``D·(include_input + 4L)`` for ``"seed"``.
 
     Args:
         L: number of octaves (``n_frequencies``), ≥ 0. L = 0 with ``include_input`` is the
@@ -113,14 +113,12 @@ class FrequencyEncoding(nn.Module):
             raise ValueError(f"FrequencyEncoding: scale must be a finite number > 0, got {scale!r}")
         self.L, self.include_input, self.scale = L, bool(include_input), float(scale)
         self.variant, self.in_dim = variant, in_dim
-        self.out_dim = in_dim * (int(self.include_input) + 2 * L)
-        # One frequency and one function (sin: False, cos: True) per entry of γ, in output order.
-        if variant == "nerf":
-            exponents = [k for k in range(L) for _ in (0, 1)]
-            use_cos = [c for _ in range(L) for c in (False, True)]
-        else:
-            exponents = list(range(2 * L))
-            use_cos = [j % 2 == 1 for j in range(2 * L)]
+        # One frequency and one function (sin: False, cos: True) per entry of γ, in output order:
+        # a sine and a cosine at each of the L (nerf) or 2L (seed) frequencies 2^k
+        octaves = L if variant == "nerf" else 2 * L
+        exponents = [k for k in range(octaves) for _ in (0, 1)]
+        use_cos = [c for _ in range(octaves) for c in (False, True)]
+        self.out_dim = in_dim * (int(self.include_input) + 2 * octaves)
         freqs = torch.tensor([2.0**e * self.scale for e in exponents], dtype=torch.float64)
         self.register_buffer("frequencies", freqs, persistent=False)
         self.register_buffer("use_cos", torch.tensor(use_cos, dtype=torch.bool), persistent=False)
@@ -151,10 +149,10 @@ class FrequencyEncoding(nn.Module):
         if self.L == 0:
             return p
         work = _compute_dtype(p.dtype)
-        x = p.to(work)[..., None, :] * self.frequencies.to(work)[:, None]  # (..., 2L, D)
+        x = p.to(work)[..., None, :] * self.frequencies.to(work)[:, None]  # (..., entries, D)
         mask = self.use_cos[:, None]
         features = torch.where(mask, torch.cos(x), torch.sin(x))
-        features = features.flatten(-2).to(p.dtype)  # (..., 2L·D), blocks of D per entry
+        features = features.flatten(-2).to(p.dtype)  # (..., entries·D), blocks of D per entry
         return torch.cat([p, features], dim=-1) if self.include_input else features
 
     def extra_repr(self) -> str:

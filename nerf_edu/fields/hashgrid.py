@@ -525,8 +525,11 @@ class HashGrid(nn.Module):
                     used[rows] = True
                 used_slots = int(used.sum())
             else:
-                v = torch.unique(vertices[:, level].reshape(-1, 3), dim=0)
-                n_vertices = v.shape[0]
+                # distinct vertices through one int64 key per vertex (a 1-D unique is a plain
+                # sort; unique over rows of 3 is several times slower)
+                v = vertices[:, level].reshape(-1, 3)
+                key = v[:, 0] + (n + 1) * (v[:, 1] + (n + 1) * v[:, 2])
+                n_vertices = int(torch.unique(key).numel())
                 used_slots = int(torch.unique(index[:, level]).numel())
             out.append(dict(level=level, resolution=n, vertices=n_vertices, slots=size,
                             used_slots=used_slots, collisions=n_vertices - used_slots,

@@ -1,6 +1,6 @@
 """Rendering: cameras and rays, samplers, compositing (Chapter 2), and what later chapters add.
 
-The names other modules rely on (see DESIGN.md, "Public API"):
+The names other modules rely on (``book/architecture.md`` places them in the package):
 
 - :mod:`~nerf_edu.render.rays`: :class:`Intrinsics`, :func:`pixel_rays`, :func:`ray_aabb`;
 - :mod:`~nerf_edu.render.sampling`: :func:`stratified_samples`, :func:`deltas_from_t`;

@@ -110,6 +110,11 @@ def sample_pdf(
             e = torch.empty(*batch, n + 1, device=cdf.device, dtype=work)
             s = torch.cumsum(e.exponential_(generator=generator), dim=-1)
             u = s[..., :n] / s[..., n:]
+            # in float32 the ratio rounds to exactly 1 for ~4e-3 of the rays at n = 20 000; a
+            # u of 1 would be searched past the cdf and land in the last bin even when it has
+            # no weight, so keep it below 1 (the largest float under 1 maps to the end of the
+            # last bin with weight)
+            u = u.clamp(max=1.0 - torch.finfo(work).eps / 2)
         # F[below] <= u < F[below+1]: with right=True a u on a plateau (zero-weight bins) is
         # assigned to the next bin with mass, so the denominator below is never zero for u < 1.
         m = weights.shape[-1]

@@ -291,9 +291,9 @@ class TrainConfig(JsonConfig):
             raise ValueError(f"downscale: must be a number >= 1, got {self.downscale!r}; use "
                              "1 (full size), 2, 4, ...")
         from nerf_edu.data.scenes import SCENES
-        from nerf_edu.data.transforms import _background
+        from nerf_edu.data.transforms import background_colour
 
-        _background(self.background)  # 'white', 'black' or (r, g, b): a ValueError says which
+        background_colour(self.background)  # 'white', 'black' or (r, g, b), or a ValueError
 
         if self.data is None and self.scene not in SCENES:
             raise ValueError(
@@ -311,26 +311,6 @@ class TrainConfig(JsonConfig):
                              "set n_fine to 0")
         if not 0 <= self.sh_degree <= 4:
             raise ValueError(f"sh_degree: must be in 0..4, got {self.sh_degree}; use one of those")
-        if self.field is not None:
-            self._check_field()
-
-    def _check_field(self) -> None:
-        """Build the model on PyTorch's meta device (shapes only, no memory, no data), so that
-        a field config the field rejects is reported as this option before anything is loaded.
-        The fields raise ValueError naming the entry; a computation the meta device cannot do
-        ends the check (the real build checks the rest)."""
-        import torch
-
-        from nerf_edu.train.models import model_spec
-
-        box = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-        try:
-            with torch.device("meta"):
-                model_spec(self.model).build(self, box, 1.0)
-        except (ValueError, TypeError) as err:
-            raise ValueError(f"field: {err}; correct the field config") from None
-        except (RuntimeError, NotImplementedError):
-            pass
 
     # -- the model this config describes -------------------------------------------------
     def field_config(self, aabb: Any = None) -> dict:

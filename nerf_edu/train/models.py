@@ -233,6 +233,22 @@ REGISTRY: dict[str, ModelSpec] = {
 }
 
 
+def check_model(config: TrainConfig) -> None:
+    """Build ``config``'s model on PyTorch's meta device (shapes only, no memory, no data), so
+    that a field config the field rejects is reported, as the ``field`` option, before anything
+    is loaded: a ValueError ``field: ...``. A computation the meta device cannot do ends the
+    check (the real build checks the rest). The trainer calls it where training starts; the
+    config itself never builds a model (``config`` is below ``models``)."""
+    box = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    try:
+        with torch.device("meta"):
+            model_spec(config.model).build(config, box, 1.0)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"field: {err}; correct the field config") from None
+    except (RuntimeError, NotImplementedError):
+        pass
+
+
 def model_spec(name: str) -> ModelSpec:
     """The spec of ``--model name`` (a ValueError naming the choices otherwise)."""
     try:

@@ -38,7 +38,7 @@ from nerf_edu.train.checkpoint import save_checkpoint
 from nerf_edu.train.config import TrainConfig
 from nerf_edu.train.device import resolve_device
 from nerf_edu.train.metrics import psnr, ssim
-from nerf_edu.train.models import model_spec, skipped_fraction
+from nerf_edu.train.models import check_model, model_spec, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
 from nerf_edu.train.runs import (
     StepGuard,
@@ -212,7 +212,7 @@ def _targets(colors: torch.Tensor, idx: torch.Tensor, background: torch.Tensor,
              alphas: torch.Tensor | None, generator: torch.Generator):
     r"""Target colours of the batch and the background to render it with: the dataset's, or
     with ``alphas`` a random colour :math:`\mathbf b` per ray and the pixel re-composited on it,
-    :math:`\mathbf c = \mathbf c_	ext{white} + (1 - a)(\mathbf b - \mathbf c_	ext{white bg})`."""
+    :math:`\mathbf c = \mathbf c_\text{white} + (1 - a)(\mathbf b - \mathbf c_\text{white bg})`."""
     if alphas is None:
         return colors[idx], background
     bg = torch.rand(idx.shape[0], 3, generator=generator, device=colors.device)
@@ -254,6 +254,10 @@ def train(
     a later call with ``resume=True`` continues.
     """
     run_dir = None if out is None else Path(out)
+    try:  # a field config the field rejects: before anything is loaded or written
+        check_model(config)
+    except ValueError as err:
+        raise TrainError(str(err)) from None
     ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=TrainError)
     device = resolve_device(config.device)
     # a damaged or foreign checkpoint stops here, before anything is loaded or written

@@ -1,0 +1,67 @@
+"""The package's source text: no control characters (a TAB inside a raw docstring's maths, as
+``\\t`` typed into a non-raw string becomes, breaks the rendered formula)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1] / "nerf_edu"
+FILES = sorted(ROOT.rglob("*.py")) + sorted(ROOT.rglob("*.cpp"))
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_tabs_or_control_characters(path):
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        bad = [hex(ord(ch)) for ch in line if ord(ch) < 32]
+        assert not bad, f"{path.name}:{number} holds control character(s) {bad}: {line!r}"
+
+
+PROJECT = ROOT.parent
+TEXT = [p for part in ("nerf_edu", "tests", "chapters", "book", ".ci") for p in
+        sorted((PROJECT / part).rglob("*")) if p.is_file() and "_build" not in p.parts
+        and p.suffix in (".py", ".md", ".ipynb", ".yml", ".toml", ".cpp", "")
+        and "__pycache__" not in p.parts] + [PROJECT / "README.md", PROJECT / "pyproject.toml"]
+
+
+@pytest.mark.parametrize("path", TEXT, ids=lambda p: str(p.relative_to(PROJECT)))
+def test_the_project_cites_nothing_outside_it(path):
+    """The architecture is written down in book/architecture.md; no file points at design notes
+    or scratch folders that live outside the repository (the reference data in ../shared/data
+    is read, never cited as documentation)."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    for outside in ("DESIGN.md", "STYLE.md", "/work/", "tmp-notes"):
+        if path.name == "test_source_text.py":
+            continue
+        assert outside not in text, f"{path.relative_to(PROJECT)} cites {outside!r}"
+
+
+def _imports(path):
+    import ast
+
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            yield node.module, [a.name for a in node.names]
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                yield a.name, []
+
+
+def test_imports_follow_the_architecture():
+    """book/architecture.md: the config never builds a model (no config -> models cycle), the
+    avatar trainer stands on the run machinery, not on the NeRF trainer, and no private name
+    crosses a package boundary."""
+    config = dict(_imports(ROOT / "train" / "config.py"))
+    assert "nerf_edu.train.models" not in config
+    for path in (ROOT / "avatar").glob("*.py"):
+        assert "nerf_edu.train.trainer" not in dict(_imports(path)), path.name
+    for path in ROOT.rglob("*.py"):
+        package = path.relative_to(ROOT).parts[0]
+        for module, names in _imports(path):
+            parts = module.split(".")
+            if parts[0] != "nerf_edu" or len(parts) < 2 or parts[1] == package:
+                continue
+            private = [n for n in names if n.startswith("_")]
+            assert not private, f"{path.relative_to(ROOT)} imports {private} from {module}"
