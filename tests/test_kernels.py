@@ -227,3 +227,26 @@ def test_a_failed_build_warns_once_and_the_reference_runs(monkeypatch):
     lines = [str(w.message) for w in caught]
     assert len(lines) == 1 and "no C++ compiler found" in lines[0] and "reference" in lines[0]
     assert bool(torch.isfinite(out.rgb).all()) and not kernels.available()
+
+
+def test_a_build_that_failed_is_not_compiled_again(monkeypatch, tmp_path):
+    """Each attempt that fails leaves a marker (per source and flags), so a new process goes
+    straight to the build that works instead of re-running the compiler for each that does not."""
+    import torch.utils.cpp_extension as ext
+
+    monkeypatch.setattr(ext, "_get_build_directory", lambda name, verbose=False: str(tmp_path /
+                                                                                       name))
+    monkeypatch.setattr(kernels, "_attempts", lambda: [("a", ["-x"], []), ("b", ["-y"], [])])
+    monkeypatch.setattr(kernels.shutil, "which", lambda program: f"/usr/bin/{program}")
+    calls = []
+
+    def load(name, **kw):
+        calls.append(name)
+        if name == "a":
+            raise RuntimeError("unsupported flag -x")
+        return f"module {name}"
+
+    monkeypatch.setattr(ext, "load", load)
+    assert kernels._build() == "module b" and calls == ["a", "b"]
+    assert kernels._build() == "module b" and calls == ["a", "b", "b"]  # "a" not tried again
+    assert "unsupported flag -x" in next((tmp_path / "a").glob(".failed-*")).read_text()

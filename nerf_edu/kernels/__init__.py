@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import platform as _platform
+import shutil
 import sys
 import threading
 import warnings
@@ -95,14 +96,39 @@ def _build():
     except ImportError:
         pass
     errors = []
-    attempts = _attempts()
-    for name, cflags, ldflags in attempts:
+    for name, cflags, ldflags in _attempts():
+        # a build that failed on this machine for this source and these flags is not tried
+        # again in every new process (each try is a compiler run of ~40 s)
+        marker = _failure_marker(name, cflags + ldflags)
+        if marker is not None and marker.is_file():
+            errors.append(marker.read_text()[:160])
+            continue
         try:
             return load(name=name, sources=[str(_SOURCE)], extra_cflags=cflags,
                         extra_ldflags=ldflags, verbose=False)
         except Exception as err:  # noqa: BLE001 - a compiler's failure is reported, not raised
             errors.append(" ".join(str(err).split())[:160] or type(err).__name__)
+            if marker is not None and shutil.which("c++") is not None:
+                try:  # only where a compiler exists: its absence may be fixed by installing one
+                    marker.parent.mkdir(parents=True, exist_ok=True)
+                    marker.write_text(errors[-1])
+                except OSError:
+                    pass
     raise RuntimeError(errors[-1])
+
+
+def _failure_marker(name: str, flags: list[str]) -> Path | None:
+    """Where a failed build of ``name`` with ``flags`` of the current source is remembered."""
+    import hashlib
+
+    from torch.utils.cpp_extension import _get_build_directory
+
+    try:
+        root = Path(_get_build_directory(name, verbose=False))
+    except Exception:  # noqa: BLE001
+        return None
+    key = hashlib.sha256(_SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:16]
+    return root / f".failed-{key}"
 
 
 def extension():
