@@ -87,8 +87,8 @@ _TRAIN_OPTIONS = {
 def _user_errors():
     """The error types whose message is meant for the user (one line, exit 2)."""
     from nerf_edu.data import DatasetError
+    from nerf_edu.run.device import DeviceError
     from nerf_edu.train import CheckpointError, TrainError
-    from nerf_edu.train.device import DeviceError
 
     return (DatasetError, CheckpointError, TrainError, DeviceError)
 
@@ -150,9 +150,9 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from nerf_edu.run.runs import read_run_config
     from nerf_edu.train import TrainConfig, TrainError, train
     from nerf_edu.train.models import check_model
-    from nerf_edu.train.runs import read_run_config
 
     _one_line_warnings()
     if _wants_avatar(args):
@@ -375,7 +375,7 @@ def _check_options(args: argparse.Namespace) -> None:
     """Refuse options that cannot work before a command starts (nothing is read or written
     yet): an --out that is a file, --data that is neither a folder nor a JSON file, options of
     the other trainer, a --reenact folder that is not INSTA, scene sizes out of range."""
-    from nerf_edu.train.config import MAX_SCENE_SIZE
+    from nerf_edu.run.config import MAX_SCENE_SIZE
 
     if args.command == "train":
         _check_folder_option("--out", args.out)
@@ -515,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"nerf-edu: error: {err}", file=sys.stderr)
         return 2
     except (RuntimeError, MemoryError) as err:  # out of memory outside a training step
-        from nerf_edu.train.runs import is_out_of_memory
+        from nerf_edu.run.runs import is_out_of_memory
 
         if not is_out_of_memory(err):
             raise

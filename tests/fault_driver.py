@@ -66,7 +66,7 @@ def install(point: str, n: int) -> None:
             os.fsync(fh.fileno())
             _die()
 
-        torch.save = half_save  # what nerf_edu.train.checkpoint calls
+        torch.save = half_save  # what nerf_edu.run.checkpoint calls
     elif point == "eval":
         import nerf_edu.avatar.train as avatar_train
         import nerf_edu.train.trainer as trainer

@@ -151,8 +151,8 @@ def test_a_broken_frame_found_while_training_leaves_a_new_run_folder_as_it_was(t
 
 
 def test_undo_new_run_keeps_a_run_that_has_a_checkpoint(tmp_path):
-    from nerf_edu.train.checkpoint import save_checkpoint
-    from nerf_edu.train.runs import undo_new_run
+    from nerf_edu.run.checkpoint import save_checkpoint
+    from nerf_edu.run.runs import undo_new_run
 
     class Bad(ValueError):
         pass

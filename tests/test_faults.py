@@ -1,4 +1,4 @@
-"""Faults a long training run meets, for both trainers (nerf_edu.train.runs):
+"""Faults a long training run meets, for both trainers (nerf_edu.run.runs):
 
 * SIGKILL at several points — inside a step, while a checkpoint is written, during evaluation,
   while a render is written, at a random instant — then ``--resume``: only complete checkpoints
@@ -26,9 +26,9 @@ import pytest
 import torch
 
 from nerf_edu.cli import main
+from nerf_edu.run.checkpoint import list_checkpoints, save_checkpoint
+from nerf_edu.run.runs import lock_run_dir
 from nerf_edu.train import REGISTRY, TrainConfig, TrainError, load_checkpoint, train
-from nerf_edu.train.checkpoint import list_checkpoints, save_checkpoint
-from nerf_edu.train.runs import lock_run_dir
 
 HERE = Path(__file__).resolve().parent
 DRIVER = HERE / "fault_driver.py"

@@ -55,8 +55,15 @@ def test_imports_follow_the_architecture():
     crosses a package boundary."""
     config = dict(_imports(ROOT / "train" / "config.py"))
     assert "nerf_edu.train.models" not in config
-    for path in (ROOT / "avatar").glob("*.py"):
-        assert "nerf_edu.train.trainer" not in dict(_imports(path)), path.name
+    for path in (ROOT / "avatar").glob("*.py"):  # the avatar stands on the run layer only
+        modules = dict(_imports(path))
+        assert not [m for m in modules if m.startswith("nerf_edu.train")], path.name
+        assert not any(n in ("train", "trainer") for m, names in modules.items()
+                       if m == "nerf_edu" for n in names), path.name
+    for path in (ROOT / "run").glob("*.py"):  # the run layer knows no model and no trainer
+        modules = dict(_imports(path))
+        assert not [m for m in modules if m.startswith(("nerf_edu.train", "nerf_edu.avatar",
+                                                          "nerf_edu.fields"))], path.name
     for path in ROOT.rglob("*.py"):
         package = path.relative_to(ROOT).parts[0]
         for module, names in _imports(path):

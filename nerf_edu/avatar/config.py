@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from nerf_edu.avatar.bvh import BVH_BACKENDS
 from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M
 from nerf_edu.avatar.field import CONDITIONING
-from nerf_edu.train.config import (
+from nerf_edu.run.config import (
     JsonConfig,
     check_device,
     check_positive_ints,

@@ -22,8 +22,8 @@ from nerf_edu.avatar.train import (
     train_avatar,
 )
 from nerf_edu.instrument import Report, progress, record
-from nerf_edu.train.device import resolve_device
-from nerf_edu.train.runs import open_run, read_run_config, restore
+from nerf_edu.run.device import resolve_device
+from nerf_edu.run.runs import open_run, read_run_config, restore
 
 __all__ = ["evaluate_avatar_run", "is_avatar_run", "is_insta_folder", "load_avatar_run",
            "main_job", "render_avatar_run", "summary"]

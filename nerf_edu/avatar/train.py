@@ -20,7 +20,7 @@ with :math:`\\mathbf b_r \\sim U[0,1]^3` per ray. Adam as instant-ngp (β = (0.9
 A run folder holds ``config.json`` (:class:`~nerf_edu.avatar.config.AvatarConfig`),
 ``metrics.json`` (one record per evaluation: step, seconds, PSNR, SSIM, samples/s, fraction of
 samples skipped, seconds to the first step), ``checkpoints/`` (atomic,
-:mod:`nerf_edu.train.checkpoint`) and ``renders/``.
+:mod:`nerf_edu.run.checkpoint`) and ``renders/``.
 
 >>> cfg = AvatarConfig(scene_size=24, scene_frames=8, scene_test=2, steps=4, eval_every=4,
 ...                    batch_rays=64, n_samples=12)
@@ -47,10 +47,10 @@ from nerf_edu.avatar.frames import FrameStore
 from nerf_edu.avatar.insta import InstaFrames, open_insta
 from nerf_edu.data.errors import DatasetError
 from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.train.checkpoint import save_checkpoint
-from nerf_edu.train.device import resolve_device
-from nerf_edu.train.metrics import psnr, ssim
-from nerf_edu.train.runs import (
+from nerf_edu.run.checkpoint import save_checkpoint
+from nerf_edu.run.device import resolve_device
+from nerf_edu.run.metrics import psnr, ssim
+from nerf_edu.run.runs import (
     StepGuard,
     lock_run_dir,
     prepare_run_dir,

@@ -231,7 +231,7 @@ def fit_steps(
     None — so that :func:`fit_interleaved` can take several fields one step at a time.
     :func:`fit_field` runs it to the end and returns the records.
     """
-    from nerf_edu.train.metrics import psnr
+    from nerf_edu.run.metrics import psnr
     from nerf_edu.train.rendering import ray_bounds
 
     torch.manual_seed(seed)

@@ -33,8 +33,8 @@ SWITCHES = {"no skip": (False, 0.0), "occupancy grid": (True, 0.0),
 
 
 def run(fast: bool = False) -> Report:
+    from nerf_edu.run.metrics import psnr
     from nerf_edu.train import TrainConfig, load_dataset
-    from nerf_edu.train.metrics import psnr
 
     report = Report("skip")
     data = load_dataset(TrainConfig(scene="shapes", scene_size=32 if fast else 64))

@@ -9,14 +9,14 @@ checkpoints, metrics, evaluation, rendering out.
 [['psnr', 'ssim', 'step']]
 """
 
-from nerf_edu.train.checkpoint import (
+from nerf_edu.run.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
+from nerf_edu.run.metrics import mse_to_psnr, psnr, ssim
 from nerf_edu.train.config import MODELS, TrainConfig
-from nerf_edu.train.metrics import mse_to_psnr, psnr, ssim
 from nerf_edu.train.models import REGISTRY, ModelSpec, model_spec
 from nerf_edu.train.rendering import RayRender, ray_bounds, render_image, render_rays
 from nerf_edu.train.trainer import (

@@ -18,7 +18,7 @@ jitter, inverse-CDF samples, occupancy-grid cells) comes from one ``torch.Genera
 is checkpointed with every entry of the model's ``fields`` (the occupancy grid's buffers
 included), so ``resume`` continues bit for bit — also after a SIGKILL. On CUDA a few kernels
 add with atomics and runs agree only within the noise of the seed (see
-:mod:`nerf_edu.train.runs`, which also holds the checks for damaged or foreign checkpoints, the
+:mod:`nerf_edu.run.runs`, which also holds the checks for damaged or foreign checkpoints, the
 NaN and out-of-memory handling of a step, and the run-folder lock).
 """
 
@@ -34,13 +34,10 @@ import numpy as np
 import torch
 
 from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.train.checkpoint import save_checkpoint
-from nerf_edu.train.config import TrainConfig
-from nerf_edu.train.device import resolve_device
-from nerf_edu.train.metrics import psnr, ssim
-from nerf_edu.train.models import check_model, model_spec, skipped_fraction
-from nerf_edu.train.rendering import ray_bounds
-from nerf_edu.train.runs import (
+from nerf_edu.run.checkpoint import save_checkpoint
+from nerf_edu.run.device import resolve_device
+from nerf_edu.run.metrics import psnr, ssim
+from nerf_edu.run.runs import (
     StepGuard,
     lock_run_dir,
     open_run,
@@ -51,6 +48,9 @@ from nerf_edu.train.runs import (
     take_step,
     write_png,
 )
+from nerf_edu.train.config import TrainConfig
+from nerf_edu.train.models import check_model, model_spec, skipped_fraction
+from nerf_edu.train.rendering import ray_bounds
 
 __all__ = [
     "TrainError",

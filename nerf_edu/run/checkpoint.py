@@ -23,7 +23,7 @@ import torch
 __all__ = ["CheckpointError", "checkpoint_path", "latest_checkpoint", "load_checkpoint",
            "save_checkpoint"]
 
-#: 2: the modules' state dicts under ``modules`` (nerf_edu.train.runs.snapshot).
+#: 2: the modules' state dicts under ``modules`` (nerf_edu.run.runs.snapshot).
 FORMAT = 2
 _NAME = re.compile(r"^step_(\d+)\.pt$")
 

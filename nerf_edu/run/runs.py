@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nerf_edu.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from nerf_edu.run.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
 __all__ = ["StepGuard", "is_out_of_memory", "lock_run_dir", "open_run", "prepare_run_dir",
            "read_checkpoint", "read_run_config", "restore", "snapshot", "take_step",

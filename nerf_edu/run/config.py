@@ -1,0 +1,117 @@
+"""What both trainers' configurations share: a JSON round trip (:class:`JsonConfig`) and the
+checks that name an option and its fix in one ValueError.
+
+>>> check_positive_ints(type("C", (), {"steps": 0})(), ("steps",))
+Traceback (most recent call last):
+...
+ValueError: steps: must be a positive integer, got 0; use an integer >= 1
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import TypeVar
+
+__all__ = ["MAX_SCENE_SIZE", "JsonConfig", "check_device", "check_positive_ints",
+           "check_positive_numbers", "check_scene_size"]
+
+#: The largest built-in scene, in pixels per side (rendered procedurally on the CPU: 4096² px
+#: per view is already minutes; beyond it a typo such as 10000 would only exhaust memory).
+MAX_SCENE_SIZE = 4096
+
+
+def check_device(device: object) -> None:
+    """Raise ValueError unless ``device`` is ``auto``, ``cpu``, ``cuda`` or ``cuda:N``.
+
+    >>> check_device("cuda:1")
+    >>> check_device("tpu")
+    Traceback (most recent call last):
+    ...
+    ValueError: device: expected auto, cpu, cuda or cuda:N, got 'tpu'; use one of those
+    """
+    import re
+
+    if not (isinstance(device, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?", device)):
+        raise ValueError(f"device: expected auto, cpu, cuda or cuda:N, got {device!r}; use one "
+                         "of those")
+
+
+def check_positive_ints(config: object, names: tuple[str, ...]) -> None:
+    """Raise ValueError naming the first of ``config``'s fields ``names`` that is not an
+    integer >= 1 (a huge count is valid: steps=10**9 trains until stopped)."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}: must be a positive integer, got {value!r}; use an "
+                             "integer >= 1")
+
+
+def check_positive_numbers(config: object, names: tuple[str, ...]) -> None:
+    """Raise ValueError naming the first of ``config``'s fields ``names`` that is not a finite
+    number > 0."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not (isinstance(value, (int, float))
+                                           and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}: must be a positive number, got {value!r}; use a "
+                             "finite number > 0")
+
+
+def check_scene_size(name: str, value: object) -> None:
+    """Raise ValueError unless ``value`` is a whole number of pixels in 1..MAX_SCENE_SIZE."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_SCENE_SIZE:
+        raise ValueError(f"{name}: must be a whole number of pixels in 1..{MAX_SCENE_SIZE}, got "
+                         f"{value!r}; use e.g. 64")
+
+
+_C = TypeVar("_C", bound="JsonConfig")
+
+
+class JsonConfig:
+    """JSON round trip shared by the trainers' configuration dataclasses: ``to_dict``,
+    ``to_json`` (atomic when written to a file), ``from_dict`` (unknown keys are an error that
+    names them) and ``from_json`` (text or a path such as ``RUN/config.json``)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """The config as JSON text (written to ``path`` atomically when given)."""
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=False) + "\n"
+        if path is not None:
+            path = Path(path)
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(text)
+            os.replace(tmp, path)
+        return text
+
+    @classmethod
+    def from_dict(cls: type[_C], data: dict) -> _C:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(
+                f"config: unknown option(s) {unknown}; remove them "
+                f"(known: {', '.join(sorted(names))})"
+            )
+        return cls(**data)
+
+    @classmethod
+    def from_json(cls: type[_C], text_or_path: str | Path) -> _C:
+        """Load from JSON text or from a file path (e.g. ``RUN/config.json``)."""
+        text = str(text_or_path)
+        if not text.lstrip().startswith("{"):
+            path = Path(text_or_path)
+            try:
+                text = path.read_text()
+            except OSError as err:
+                raise ValueError(f"{path}: cannot read config ({err.strerror})") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"config: not valid JSON ({err.msg} at line {err.lineno})") from None
+        return cls.from_dict(data)
