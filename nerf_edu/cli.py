@@ -103,10 +103,28 @@ def _one_line_warnings() -> None:
     warnings.showwarning = show
 
 
-#: `nerf-edu train` options of the avatar trainer (nerf_edu.avatar.config.AvatarConfig).
-_AVATAR_OPTIONS = ("model", "scene_size", "steps", "batch_rays", "lr", "eval_every",
-                   "checkpoint_every", "seed", "device", "expression", "n_samples",
-                   "scene_frames", "eval_frames", "frames_per_step")
+#: `nerf-edu train` options that only the avatar trainer has (their flags are defined in
+#: main(); which trainer takes which option is read from the config dataclasses below).
+_AVATAR_FLAGS = ("expression", "n_samples", "scene_frames", "eval_frames", "frames_per_step")
+
+
+def _config_fields(trainer: str) -> set[str]:
+    """The fields of the config dataclass of ``trainer`` ("nerf": TrainConfig, "avatar":
+    AvatarConfig): what decides which `nerf-edu train` options a trainer takes."""
+    import dataclasses
+
+    if trainer == "avatar":
+        from nerf_edu.avatar.config import AvatarConfig as config
+    else:
+        from nerf_edu.train import TrainConfig as config
+    return {f.name for f in dataclasses.fields(config)}
+
+
+def _options_of(trainer: str) -> tuple[str, ...]:
+    """The `nerf-edu train` options (as argparse dests) that name a field of ``trainer``'s
+    config, in the order of the help."""
+    fields = _config_fields(trainer)
+    return tuple(k for k in (*_TRAIN_OPTIONS, *_AVATAR_FLAGS) if k in fields)
 
 
 def _wants_avatar(args: argparse.Namespace) -> bool:
@@ -126,14 +144,15 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
     from nerf_edu.avatar.config import AvatarError
     from nerf_edu.avatar.runs import main_job
 
+    avatar_options = _options_of("avatar")
     foreign = [k for k in _TRAIN_OPTIONS
-               if k not in _AVATAR_OPTIONS and getattr(args, k) is not None]
+               if k not in avatar_options and getattr(args, k) is not None]
     if foreign:
         flag = "--" + foreign[0].replace("_", "-")
         raise UserError(f"{flag}: not an option of the avatar trainer (the default without "
                         "--data or --scene); it applies to --model nerf|ngp|voxel, e.g. add "
                         "--scene shapes")
-    options = {k: getattr(args, k) for k in _AVATAR_OPTIONS if getattr(args, k) is not None}
+    options = {k: getattr(args, k) for k in avatar_options if getattr(args, k) is not None}
     if args.data is not None:
         options["data"] = args.data
     if args.allow_outside_paths:
@@ -157,7 +176,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _one_line_warnings()
     if _wants_avatar(args):
         return _cmd_train_avatar(args)
-    given = {k: getattr(args, k) for k in _TRAIN_OPTIONS if getattr(args, k) is not None}
+    given = {k: getattr(args, k) for k in _options_of("nerf") if getattr(args, k) is not None}
     if "max_seconds" in given and "steps" not in given and not args.resume:
         given["steps"] = 10**9  # the time budget decides
     if args.data is not None:
@@ -362,7 +381,6 @@ def _real(text: str) -> float:
 #: that only the avatar trainer reads: given to the other trainer they would be ignored.
 _NERF_ONLY_FLAGS = {"strict": "--strict", "no_occupancy": "--no-occupancy",
                     "random_background": "--random-background"}
-_AVATAR_ONLY = ("expression", "n_samples", "scene_frames", "eval_frames", "frames_per_step")
 
 
 def _check_folder_option(flag: str, path: str | None) -> None:
@@ -391,7 +409,9 @@ def _check_options(args: argparse.Namespace) -> None:
                 raise UserError(f"{given[0]}: not an option of the avatar trainer (INSTA "
                                 "folders, the built-in head); drop it")
         else:
-            given = [k for k in _AVATAR_ONLY if getattr(args, k) is not None]
+            nerf = _config_fields("nerf")
+            given = [k for k in _options_of("avatar")
+                     if k not in nerf and getattr(args, k) is not None]
             if given:
                 flag = "--" + given[0].replace("_", "-")
                 raise UserError(f"{flag}: an option of the avatar trainer only (--data "

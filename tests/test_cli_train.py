@@ -101,3 +101,23 @@ def test_scene_make_never_writes_into_a_folder_that_holds_files(tmp_path, capsys
     assert "is not empty" in err and "pass a new or empty folder" in err
     assert [p.name for p in out.iterdir()] == ["transforms.json"]
     assert (out / "transforms.json").read_text() == "my own dataset\n"
+
+
+def test_train_options_are_config_fields_and_trainers_are_read_from_them():
+    """Which trainer takes which `nerf-edu train` option comes from the config dataclasses, not
+    from hand-kept lists: every option names a field of TrainConfig or AvatarConfig, and each
+    trainer takes exactly the options that name one of its fields."""
+    import dataclasses
+
+    from nerf_edu import cli
+    from nerf_edu.avatar.config import AvatarConfig
+    from nerf_edu.train import TrainConfig
+
+    nerf = {f.name for f in dataclasses.fields(TrainConfig)}
+    avatar = {f.name for f in dataclasses.fields(AvatarConfig)}
+    options = set(cli._TRAIN_OPTIONS) | set(cli._AVATAR_FLAGS)
+    assert options <= nerf | avatar, sorted(options - nerf - avatar)
+    assert set(cli._options_of("nerf")) == options & nerf
+    assert set(cli._options_of("avatar")) == options & avatar
+    assert {"expression", "frames_per_step"} <= set(cli._options_of("avatar")) - nerf
+    assert {"max_seconds", "batch_samples"} <= set(cli._options_of("nerf")) - avatar
