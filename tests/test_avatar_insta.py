@@ -67,7 +67,7 @@ def _edit(path, fn):
 @pytest.mark.parametrize("case, match", [
     ("missing_key", r"transforms_train.json: frames\[0\].mesh_path: missing"),
     ("nan_matrix", r"frames\[1\].transform_matrix: contains NaN"),
-    ("not_rigid", r"frames\[1\].transform_matrix: the 3x3 block is not a rotation"),
+    ("not_rigid", r"frames\[1\].transform_matrix: not a rigid transform"),
     ("no_focal", r"fl_x: no focal length"),
     ("bad_json", r"transforms_train.json: not valid JSON"),
     ("wrong_size", r"frames\[0\].file_path: .* is 10x10 but w x h is 24x24"),

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from nerf_edu.data.errors import DatasetError, where
+from nerf_edu.data.validate import camera_to_world, inside, misspelt, number, pixel_size, require
 from nerf_edu.render.rays import Intrinsics
 
 __all__ = [
@@ -102,15 +103,15 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         return _check_mesh(path, vertices, triangles)
     verts: list[str] = []
     faces: list[list[int]] = []
-    for number, line in enumerate(text.splitlines(), start=1):
+    for line_number, line in enumerate(text.splitlines(), start=1):
         if line.startswith("v "):
             verts.append(line[2:])
         elif line.startswith("f "):
             try:
                 ids = [int(tok.split("/")[0]) for tok in line[2:].split()]
             except ValueError:
-                raise DatasetError(f"{path}: line {number}: face '{line.strip()}' is not a list "
-                                   f"of vertex indices; write 'f i j k'") from None
+                raise DatasetError(f"{path}: line {line_number}: face '{line.strip()}' is not a "
+                                   f"list of vertex indices; write 'f i j k'") from None
             n = len(verts)
             ids = [i - 1 if i > 0 else n + i for i in ids]
             faces.extend([ids[0], ids[j], ids[j + 1]] for j in range(1, len(ids) - 1))
@@ -287,33 +288,18 @@ class InstaSplit:
         return v.min(0) - margin, v.max(0) + margin
 
 
-def _number(value, file, field, *, positive=True) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (positive and value <= 0):
-        kind = "a positive number" if positive else "a finite number"
-        raise DatasetError(f"{where(file, field)}: must be {kind}, got {value!r}; write {kind}")
-    return float(value)
-
-
 def _intrinsics(meta: dict, file: Path) -> Intrinsics:
-    for key in ("w", "h"):
-        if key not in meta:
-            raise DatasetError(f"{where(file, key)}: missing; write the image size in pixels")
-        value = meta[key]
-        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
-                                           and float(value).is_integer() and value > 0):
-            raise DatasetError(f"{where(file, key)}: must be a positive integer, got {value!r}; "
-                               f"write the image size in pixels as a JSON number")
-    w, h = int(meta["w"]), int(meta["h"])
+    w, h = (pixel_size(require(meta, key, file), file, key) for key in ("w", "h"))
 
     def focal(axis: str, size: int) -> float | None:
         if f"fl_{axis}" in meta:
-            return _number(meta[f"fl_{axis}"], file, f"fl_{axis}")
+            return number(meta[f"fl_{axis}"], file, f"fl_{axis}", positive=True)
         if f"camera_angle_{axis}" in meta:
-            angle = _number(meta[f"camera_angle_{axis}"], file, f"camera_angle_{axis}")
+            angle = number(meta[f"camera_angle_{axis}"], file, f"camera_angle_{axis}",
+                           positive=True)
             return 0.5 * size / math.tan(0.5 * angle)
         if f"{axis}_fov" in meta:  # degrees, as instant-ngp spells it
-            angle = math.radians(_number(meta[f"{axis}_fov"], file, f"{axis}_fov"))
+            angle = math.radians(number(meta[f"{axis}_fov"], file, f"{axis}_fov", positive=True))
             return 0.5 * size / math.tan(0.5 * angle)
         return None
 
@@ -323,33 +309,9 @@ def _intrinsics(meta: dict, file: Path) -> Intrinsics:
                            f"or x_fov); write one")
     fx = fx if fx is not None else fy
     fy = fy if fy is not None else fx
-    cx = _number(meta.get("cx", 0.5 * w), file, "cx", positive=False)
-    cy = _number(meta.get("cy", 0.5 * h), file, "cy", positive=False)
+    cx = number(meta.get("cx", 0.5 * w), file, "cx")
+    cy = number(meta.get("cy", 0.5 * h), file, "cy")
     return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, w=w, h=h)
-
-
-def _matrix(value, file: Path, field: str) -> np.ndarray:
-    try:
-        m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{where(file, field)}: not a 4x4 list of numbers; write the "
-                           f"camera-to-world matrix") from None
-    if m.shape == (3, 4):
-        m = np.vstack([m, [0, 0, 0, 1]])
-    if m.shape != (4, 4):
-        raise DatasetError(f"{where(file, field)}: shape {m.shape}, expected 4x4; write the "
-                           f"camera-to-world matrix")
-    if not np.isfinite(m).all():
-        raise DatasetError(f"{where(file, field)}: contains NaN or inf; write a finite 4x4 "
-                           f"matrix")
-    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
-        raise DatasetError(f"{where(file, field)}: last row is {m[3].tolist()}, expected "
-                           f"[0, 0, 0, 1]; write a rigid camera-to-world matrix")
-    R = m[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-        raise DatasetError(f"{where(file, field)}: the 3x3 block is not a rotation (not "
-                           f"orthonormal with det +1); write a rigid camera-to-world matrix")
-    return m
 
 
 def _first_line(err: BaseException) -> str:
@@ -442,7 +404,6 @@ def _frame_paths(root: Path, entry: dict, file: Path, field: str,
                  allow_outside: bool) -> dict[str, Path]:
     """The frame's files, each refused when it is not a path inside ``root`` (unless
     ``allow_outside``) — checked for every path the frame lists, read or not."""
-    from nerf_edu.data.transforms import inside, misspelt
 
     for key in _FRAME_KEYS:
         if key not in entry:
@@ -754,7 +715,7 @@ def open_insta(
             raise DatasetError(f"{where(file, f'frames[{i}]')}: must be an object, got "
                                f"{entry!r:.40}; write one object per frame")
     depth_scale = meta.get("integer_depth_scale", DEPTH_SCALE_MM)
-    depth_scale = _number(depth_scale, file, "integer_depth_scale")
+    depth_scale = number(depth_scale, file, "integer_depth_scale", positive=True)
     canonical_path = root / "canonical.obj"
     if not canonical_path.is_file():
         raise DatasetError(f"{canonical_path}: not found; write the canonical (neutral) tracked "
@@ -768,7 +729,7 @@ def open_insta(
     c2w = []
     for i in order:  # the small per-frame checks, at once: matrices, files that must exist
         entry, path, field = frames[i], paths[i], f"frames[{i}]"
-        c2w.append(_matrix(entry["transform_matrix"], file, f"{field}.transform_matrix"))
+        c2w.append(camera_to_world(entry["transform_matrix"], file, f"{field}.transform_matrix"))
         for key in _FRAME_KEYS:
             if key != "transform_matrix":
                 _existing(path[key], file, f"{field}.{key}", entry[key])

@@ -37,6 +37,15 @@ import torch
 
 from nerf_edu.data.distortion import undistort_pixels
 from nerf_edu.data.errors import DatasetError, DatasetWarning, where
+from nerf_edu.data.validate import (
+    camera_to_world,
+    check_inside,
+    inside,
+    misspelt,
+    number,
+    pixel_size,
+    require,
+)
 
 __all__ = [
     "BACKGROUNDS",
@@ -219,96 +228,6 @@ class Dataset:
 # --------------------------------------------------------------------------------------------
 
 
-def _number(value, file, name: str, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise DatasetError(
-            f"{where(file, name)}: expected a number, got {type(value).__name__} {value!r}; "
-            "write a plain JSON number"
-        )
-    if not math.isfinite(value):
-        raise DatasetError(f"{where(file, name)}: is {value}; write a finite number")
-    if positive and value <= 0:
-        raise DatasetError(f"{where(file, name)}: must be > 0, got {value}; fix the value")
-    return float(value)
-
-
-def _size(value, file, name: str) -> int:
-    v = _number(value, file, name, positive=True)
-    if v != int(v):
-        raise DatasetError(
-            f"{where(file, name)}: image size must be a whole number of pixels, got {value}; "
-            "write the image's size in pixels"
-        )
-    return int(v)
-
-
-def _matrix(value, file, name: str) -> np.ndarray:
-    """A 4x4 rigid camera-to-world matrix (3x4 accepted; the last row is then added)."""
-    try:
-        m = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DatasetError(
-            f"{where(file, name)}: not a matrix of numbers; write 4 rows of 4 numbers"
-        ) from None
-    if m.shape == (3, 4):
-        m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
-    if m.shape != (4, 4):
-        raise DatasetError(
-            f"{where(file, name)}: shape {list(m.shape)}, expected 4x4; write 4 rows of 4 numbers"
-        )
-    if not np.isfinite(m).all():
-        raise DatasetError(f"{where(file, name)}: contains NaN or infinity; write a finite matrix")
-    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
-        raise DatasetError(
-            f"{where(file, name)}: last row is {m[3].tolist()}, expected [0, 0, 0, 1]; "
-            "write a camera-to-world (rigid) matrix"
-        )
-    rot = m[:3, :3]
-    orth = np.abs(rot.T @ rot - np.eye(3)).max()
-    det = np.linalg.det(rot)
-    if orth > 1e-3 or det <= 0:
-        raise DatasetError(
-            f"{where(file, name)}: not a rigid transform (|R^T R - I| = {orth:.2g}, "
-            f"det R = {det:.3g}); write a rotation (orthonormal, det +1) in the 3x3 block"
-        )
-    return m
-
-
-def misspelt(obj: dict, key: str, known=()) -> str | None:
-    """A key of ``obj`` that looks like a misspelling of ``key`` (None when there is none);
-    keys in ``known`` (other valid names) are not candidates.
-
-    >>> misspelt({"transform_matrx": 1, "file_path": 2}, "transform_matrix")
-    'transform_matrx'
-    >>> misspelt({"fl_X": 1, "fl_y": 2}, "fl_x", known=("fl_y",))
-    'fl_X'
-    """
-    import difflib
-
-    names = [k for k in obj if isinstance(k, str) and k != key and k not in known]
-    same = [k for k in names if k.lower() == key.lower()]
-    close = same or difflib.get_close_matches(key, names, n=1, cutoff=0.75)
-    return close[0] if close else None
-
-
-def missing_key(obj: dict, key: str, file, prefix: str = "") -> DatasetError:
-    """The error for ``key`` absent from ``obj``: names a likely misspelling when there is one."""
-    near = misspelt(obj, key)
-    if near is not None:
-        return DatasetError(f"{where(file, prefix + key)}: missing key, but '{prefix}{near}' is "
-                            f"present; rename '{near}' to '{key}'")
-    have = ", ".join(sorted(map(str, obj))) or "none"
-    return DatasetError(
-        f"{where(file, prefix + key)}: missing key (keys present: {have}); add '{key}'"
-    )
-
-
-def _require(obj: dict, key: str, file, prefix: str = "") -> object:
-    if key not in obj:
-        raise missing_key(obj, key, file, prefix)
-    return obj[key]
-
-
 def _read_json(path: Path) -> dict:
     try:
         text = path.read_text()
@@ -328,7 +247,7 @@ def _read_json(path: Path) -> dict:
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: top level is a {type(data).__name__}, expected an object; "
                            "write an object with the camera keys and 'frames'")
-    frames = _require(data, "frames", path)
+    frames = require(data, "frames", path)
     if not isinstance(frames, list) or not frames:
         raise DatasetError(
             f"{path}: frames: expected a non-empty list of frames, got {frames!r:.40}; "
@@ -391,33 +310,6 @@ def _resize(arr: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.stack(chans, axis=-1).astype(np.float32)
 
 
-def inside(root: Path, file_path, file, name: str, allow_outside: bool,
-           what: str = "image", how: str = "allow_outside=True (--allow-outside-paths)") -> Path:
-    """``root / file_path``, refused (one line naming ``file`` and field ``name``) when
-    ``file_path`` is not a non-empty string or, unless ``allow_outside``, when it leads outside
-    ``root`` — through ``..``, an absolute path or a symbolic link (see :func:`check_inside`)."""
-    if not isinstance(file_path, str) or not file_path:
-        raise DatasetError(
-            f"{where(file, name)}: expected a relative path string, got {file_path!r}; write "
-            f"the {what}'s path relative to the dataset folder"
-        )
-    path = root / file_path
-    check_inside(root, path, file_path, file, name, allow_outside, what, how)
-    return path
-
-
-def check_inside(root: Path, path: Path, file_path: str, file, name: str, allow_outside: bool,
-                 what: str = "image",
-                 how: str = "allow_outside=True (--allow-outside-paths)") -> None:
-    """Refuse ``path`` (written ``file_path`` in field ``name`` of ``file``) when, resolved
-    (``..`` and symbolic links followed), it is not inside ``root``, unless ``allow_outside``."""
-    if not allow_outside and not path.resolve().is_relative_to(root.resolve()):
-        raise DatasetError(
-            f"{where(file, name)}: '{file_path}' points outside the dataset folder {root}; "
-            f"move the {what} inside it, or pass {how}"
-        )
-
-
 def _resolve_image(root: Path, file_path: str, form: str, file, name: str, allow_outside: bool):
     """The image path of a frame (or None when absent); refuses paths outside ``root``."""
     path = inside(root, file_path, file, name, allow_outside)
@@ -458,8 +350,8 @@ def _parse_frames(path: Path, data: dict, root: Path, form: str, allow_outside: 
         prefix = f"frames[{i}]."
         if not isinstance(frame, dict):
             raise DatasetError(f"{path}: frames[{i}]: expected an object, got {frame!r:.40}")
-        file_path = _require(frame, "file_path", path, prefix)
-        c2w = _matrix(_require(frame, "transform_matrix", path, prefix), path,
+        file_path = require(frame, "file_path", path, prefix)
+        c2w = camera_to_world(require(frame, "transform_matrix", path, prefix), path,
                       prefix + "transform_matrix")
         image = _resolve_image(root, file_path, form, path, prefix + "file_path", allow_outside)
         if image is None:
@@ -482,16 +374,16 @@ def _camera(
         if "fl_x" not in keys:
             raise DatasetError(f"{where(file, prefix + 'fl_x')}: missing key; add 'fl_x' to the "
                                "frame or at the top level")
-        w = _size(keys["w"], file, name("w")) if "w" in keys else image_w
-        h = _size(keys["h"], file, name("h")) if "h" in keys else image_h
-        fx = _number(keys["fl_x"], file, name("fl_x"), positive=True)
-        fy = _number(keys.get("fl_y", fx), file, name("fl_y"), positive=True)
-        cx = _number(keys.get("cx", w / 2), file, name("cx"))
-        cy = _number(keys.get("cy", h / 2), file, name("cy"))
-        dist = {k: _number(keys.get(k, 0.0), file, name(k)) for k in ("k1", "k2", "p1", "p2")}
+        w = pixel_size(keys["w"], file, name("w")) if "w" in keys else image_w
+        h = pixel_size(keys["h"], file, name("h")) if "h" in keys else image_h
+        fx = number(keys["fl_x"], file, name("fl_x"), positive=True)
+        fy = number(keys.get("fl_y", fx), file, name("fl_y"), positive=True)
+        cx = number(keys.get("cx", w / 2), file, name("cx"))
+        cy = number(keys.get("cy", h / 2), file, name("cy"))
+        dist = {k: number(keys.get(k, 0.0), file, name(k)) for k in ("k1", "k2", "p1", "p2")}
         cam = Camera(fx, fy, cx, cy, w, h, **dist)
     else:
-        angle = _number(keys["camera_angle_x"], file, "camera_angle_x", positive=True)
+        angle = number(keys["camera_angle_x"], file, "camera_angle_x", positive=True)
         if angle >= math.pi:
             raise DatasetError(
                 f"{where(file, 'camera_angle_x')}: {angle} rad is not a field of view below pi; "
@@ -499,7 +391,7 @@ def _camera(
             )
         fx = 0.5 * image_w / math.tan(0.5 * angle)
         if "camera_angle_y" in keys:
-            angle_y = _number(keys["camera_angle_y"], file, "camera_angle_y", positive=True)
+            angle_y = number(keys["camera_angle_y"], file, "camera_angle_y", positive=True)
             fy = 0.5 * image_h / math.tan(0.5 * angle_y)
         else:
             fy = fx
@@ -607,19 +499,19 @@ def _form(data: dict, path: Path) -> str:
 def _aabb_scale(data: dict, form: str, path: Path) -> float:
     if form == "blender" and "aabb_scale" not in data:
         return 1.0
-    return _number(data.get("aabb_scale", 1), path, "aabb_scale", positive=True)
+    return number(data.get("aabb_scale", 1), path, "aabb_scale", positive=True)
 
 
 def _aabb(data: dict, form: str, path: Path) -> np.ndarray:
     if form == "blender" and "aabb_scale" not in data:
         return np.array(BLENDER_AABB, dtype=np.float32)
-    aabb_scale = _number(data.get("aabb_scale", 1), path, "aabb_scale", positive=True)
-    scale = _number(data.get("scale", NGP_SCALE), path, "scale", positive=True)
+    aabb_scale = number(data.get("aabb_scale", 1), path, "aabb_scale", positive=True)
+    scale = number(data.get("scale", NGP_SCALE), path, "scale", positive=True)
     offset = data.get("offset", list(NGP_OFFSET))
     if not isinstance(offset, list) or len(offset) != 3:
         raise DatasetError(f"{path}: offset: expected a list of 3 numbers, got {offset!r:.40}; "
                            "write [x, y, z]")
-    offset = np.array([_number(o, path, "offset") for o in offset])
+    offset = np.array([number(o, path, "offset") for o in offset])
     # ngp's cube [0.5 - a/2, 0.5 + a/2]^3 mapped back to file coordinates: (q - offset) / scale
     lo = (0.5 - aabb_scale / 2 - offset) / scale
     hi = (0.5 + aabb_scale / 2 - offset) / scale
