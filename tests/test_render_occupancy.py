@@ -200,13 +200,16 @@ def test_render_packed_image_matches_render_packed():
     field = _blocky_field(_blocky_density(5))
     o, d, _, _ = _camera_rays(n=12, seed=3)
     box = torch.tensor(AABB, dtype=torch.float64)
-    image, samples = render_packed_image(field, o.reshape(3, 4, 3), d.reshape(3, 4, 3), box,
-                                         step_size=0.05, epsilon=0.0, background=1.0, chunk=5)
+    out = render_packed_image(field, o.reshape(3, 4, 3), d.reshape(3, 4, 3), box,
+                              step_size=0.05, epsilon=0.0, background=1.0, chunk=5)
+    image, samples = out.rgb, out.samples
     near, far, _ = ray_aabb(o, d, box[0], box[1])
     near = near.clamp(min=0.05)
     flat = render_packed(field, o, d, near, torch.maximum(far, near), step_size=0.05,
                          epsilon=0.0, background=1.0)
     assert image.shape == (3, 4, 3) and samples == flat.samples_evaluated
+    assert (out.samples_evaluated, out.samples_dense) == (flat.samples_evaluated,
+                                                          flat.samples_dense)
     torch.testing.assert_close(image.reshape(12, 3), flat.rgb, rtol=0, atol=1e-12)
 
 

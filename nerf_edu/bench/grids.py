@@ -188,9 +188,10 @@ def render_view(field, origins, directions, aabb, *, step_size, grid=None, epsil
                 background=None, chunk=4096):
     """Render an image's rays (H, W, 3) through
     :func:`~nerf_edu.render.occupancy.render_packed_image`: ``(rgb (H, W, 3), samples)``."""
-    return render_packed_image(field, origins, directions, aabb, step_size=step_size, grid=grid,
-                               epsilon=epsilon, density_fn=_density_fn(field),
-                               background=background, chunk=chunk)
+    out = render_packed_image(field, origins, directions, aabb, step_size=step_size, grid=grid,
+                              epsilon=epsilon, density_fn=_density_fn(field),
+                              background=background, chunk=chunk)
+    return out.rgb, out.samples
 
 
 def fit_steps(

@@ -46,6 +46,7 @@ from nerf_edu.render.packed import PackedSamples, composite_packed, pack_info
 
 __all__ = [
     "OccupancyGrid",
+    "PackedImage",
     "PackedRender",
     "PackedSamples",
     "composite_packed",
@@ -439,6 +440,15 @@ def render_packed(
 
 
 
+class PackedImage(NamedTuple):
+    """What :func:`render_packed_image` returns."""
+
+    rgb: Tensor  #: (H, W, C)
+    samples: int  #: field evaluations, density-only ones included
+    samples_evaluated: int  #: full (σ, c) evaluations
+    samples_dense: int  #: what the same fixed step without any skipping would evaluate
+
+
 @torch.no_grad()
 def render_packed_image(
     field,
@@ -453,24 +463,30 @@ def render_packed_image(
     background: Tensor | float | None = None,
     near_min: float = 0.05,
     chunk: int = 4096,
-) -> tuple[Tensor, int]:
+    max_samples: int | None = None,
+) -> PackedImage:
     """Render an image's rays (H, W, 3) with :func:`render_packed` in chunks of ``chunk`` rays,
-    between where each ray enters and leaves ``aabb`` (2, 3) (at least ``near_min`` ahead).
-    Returns ``(rgb (H, W, 3), field evaluations)`` (density-only ones included)."""
+    between where each ray enters and leaves ``aabb`` (2, 3) (at least ``near_min`` ahead);
+    ``max_samples``: :func:`march_rays`'s cap per ray. Returns a :class:`PackedImage`:
+    ``rgb`` (H, W, 3), field evaluations (density-only ones included), full evaluations, and
+    what the same step would evaluate without any skip."""
     from nerf_edu.render.rays import ray_aabb
 
     shape = origins.shape[:-1]
     o, d = origins.reshape(-1, 3), directions.reshape(-1, 3)
     if density_fn is None and hasattr(field, "density"):
         density_fn = field.density
-    parts, samples = [], 0
+    parts, samples, evaluated, dense = [], 0, 0, 0
     for s in range(0, o.shape[0], chunk):
         oc, dc = o[s:s + chunk], d[s:s + chunk]
         near, far, _ = ray_aabb(oc, dc, aabb[0], aabb[1])
         near = near.clamp(min=near_min)
         far = torch.maximum(far, near)
         out = render_packed(field, oc, dc, near, far, step_size=step_size, grid=grid,
-                            epsilon=epsilon, density_fn=density_fn, background=background)
+                            epsilon=epsilon, density_fn=density_fn, background=background,
+                            max_samples=max_samples)
         parts.append(out.rgb)
         samples += out.samples_evaluated + out.samples_density
-    return torch.cat(parts).reshape(*shape, -1), samples
+        evaluated += out.samples_evaluated
+        dense += out.samples_dense
+    return PackedImage(torch.cat(parts).reshape(*shape, -1), samples, evaluated, dense)

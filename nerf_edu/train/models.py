@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 
 from nerf_edu.train.config import TrainConfig
-from nerf_edu.train.rendering import ray_bounds, render_image, render_rays
+from nerf_edu.train.rendering import render_image, render_rays
 
 __all__ = ["REGISTRY", "BatchRender", "GridModel", "ModelSpec", "NeRFModel", "model_spec",
            "skipped_fraction", "step_size"]
@@ -199,26 +199,17 @@ class GridModel(ModelSpec):
 
     @torch.no_grad()
     def render_image(self, config, fields, origins, directions, aabb, *, background) -> dict:
-        from nerf_edu.render.occupancy import render_packed
+        from nerf_edu.render.occupancy import render_packed_image
 
-        field, grid = fields["field"], self.skip_grid(config, fields)
-        dt = self.step_size(config, fields)
-        shape = origins.shape[:-1]
-        o, d = origins.reshape(-1, 3), directions.reshape(-1, 3)
-        parts, samples, evaluated, dense = [], 0, 0, 0
-        for start in range(0, o.shape[0], config.chunk_rays):
-            oc, dc = o[start:start + config.chunk_rays], d[start:start + config.chunk_rays]
-            near, far = ray_bounds(oc, dc, aabb, config.near_min)
-            out = render_packed(field, oc, dc, near, far, step_size=dt, grid=grid,
-                                epsilon=config.epsilon, density_fn=field.density,
-                                background=background,
-                                max_samples=self.samples_cap(config, fields))
-            parts.append(out.rgb)
-            samples += out.samples_evaluated + out.samples_density
-            evaluated += out.samples_evaluated
-            dense += out.samples_dense
-        return {"rgb": torch.cat(parts).reshape(*shape, 3), "samples": samples,
-                "samples_evaluated": evaluated, "samples_dense": dense}
+        field = fields["field"]
+        out = render_packed_image(field, origins, directions, aabb,
+                                  step_size=self.step_size(config, fields),
+                                  grid=self.skip_grid(config, fields), epsilon=config.epsilon,
+                                  density_fn=field.density, background=background,
+                                  near_min=config.near_min, chunk=config.chunk_rays,
+                                  max_samples=self.samples_cap(config, fields))
+        return {"rgb": out.rgb, "samples": out.samples,
+                "samples_evaluated": out.samples_evaluated, "samples_dense": out.samples_dense}
 
     def log_stats(self, config: TrainConfig, fields: dict) -> dict:
         grid = self.skip_grid(config, fields)
