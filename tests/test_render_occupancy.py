@@ -252,3 +252,24 @@ def test_sample_cap_random_phase_is_seeded_and_stays_on_kept_samples():
     assert not torch.equal(draws[0].t_starts, draws[2].t_starts)
     for s in draws:
         assert bool((s.samples_per_ray() <= 16).all())
+
+
+def test_grid_coverage_counts_missed_cells_and_points():
+    """A grid that knows the blocky density exactly misses nothing; the same grid with its
+    occupied cells cleared misses every cell that matters and every point with σ > 0."""
+    from nerf_edu.render.occupancy import grid_coverage
+
+    blocky = _blocky_density(6)
+
+    def sigma_fn(x):  # every occupied block well above the threshold (σΔt >= 1)
+        s = blocky(x)
+        return torch.where(s > 0, s + 50.0, s)
+
+    grid = OccupancyGrid([[-2.0] * 3, [2.0] * 3], resolution=R)  # cells = the density's blocks
+    grid.update(0, sigma_fn, 0.02)
+    full = grid_coverage(grid, sigma_fn, 0.02, generator=torch.Generator().manual_seed(0))
+    assert full["cells_that_matter"] == int(grid.occupied[0].sum()) > 0
+    assert full["missed_cells"] == 0.0 and full["missed_points"] == 0.0
+    grid.occupied.zero_()
+    empty = grid_coverage(grid, sigma_fn, 0.02, generator=torch.Generator().manual_seed(0))
+    assert empty["missed_cells"] == 1.0 and empty["missed_points"] == 1.0

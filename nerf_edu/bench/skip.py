@@ -9,7 +9,10 @@ Two switches: the occupancy grid (samples only in occupied cells) and early ray 
   combination of switches (the grid: :data:`RENDER_GRID_UPDATES` full updates of the trained
   field's density): samples evaluated per ray (field queries, including the density
   queries of the termination pass), seconds, PSNR, and the PSNR difference to rendering with
-  no skip at all (the exact fixed-step quadrature of the same field).
+  no skip at all (the exact fixed-step quadrature of the same field);
+- ``kind="grid"``: render-time grids from 1, 4 and 16 full updates: their build time, the
+  fraction of the cells that matter they leave unmarked and of the σ > 0 points inside those,
+  and the held-out PSNR rendered through each.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from nerf_edu.render.occupancy import OccupancyGrid
 __all__ = ["COLUMNS", "SWITCHES", "plot", "run"]
 
 COLUMNS = ["method", "kind", "grid", "termination", "samples", "seconds", "seconds_per_step",
-           "psnr", "psnr_loss", "steps"]
+           "psnr", "psnr_loss", "steps", "missed_cells", "missed_points"]
 
 #: Full updates of the render-time occupancy grid (each evaluates every cell at a random point).
 RENDER_GRID_UPDATES = 16
@@ -61,6 +64,7 @@ def run(fast: bool = False) -> Report:
     for k in range(RENDER_GRID_UPDATES):
         grid.update(k, field.density, step_size, generator=generator)
     views = min(2 if fast else 4, len(data.val))
+    report.extend(_grid_updates(field, data, step_size, views, psnr))
     rows = []
     for name, (use_grid, eps) in SWITCHES.items():
         total, scores = 0, []
@@ -83,6 +87,35 @@ def run(fast: bool = False) -> Report:
         r["sample_ratio"] = base["samples"] / r["samples"]
     report.extend(rows)
     return report
+
+
+def _grid_updates(field, data, step_size: float, views: int, psnr) -> list[dict]:
+    """``kind="grid"``: render-time grids built from 1, 4 and :data:`RENDER_GRID_UPDATES` full
+    updates of the trained field (each update: one random point per cell): what building one
+    costs (seconds), how many of the cells that matter it leaves unmarked and how many of the
+    points with σ > 0 fall in them (:func:`~nerf_edu.render.occupancy.grid_coverage`, 32 points
+    per cell), and what that does to the held-out views (grid on, no termination)."""
+    from nerf_edu.render.occupancy import grid_coverage
+
+    out = []
+    for updates in (1, 4, RENDER_GRID_UPDATES):
+        grid = OccupancyGrid(data.aabb, resolution=32, warmup_steps=updates)
+        generator = torch.Generator().manual_seed(0)
+        with Stopwatch() as build:
+            for k in range(updates):
+                grid.update(k, field.density, step_size, generator=generator)
+        coverage = grid_coverage(grid, field.density, step_size,
+                                 generator=torch.Generator().manual_seed(1))
+        scores = []
+        for v in range(views):
+            o, d = data.val.rays(v)
+            rgb, _ = render_view(field, o, d, data.aabb, step_size=step_size, grid=grid,
+                                 epsilon=0.0, background=data.background)
+            scores.append(psnr(rgb, data.val.images[v]))
+        out.append(record(f"grid from {updates} update(s)", seconds=build.seconds, kind="grid",
+                          updates=updates, psnr=sum(scores) / views,
+                          fraction_occupied=grid.fraction_occupied(), **coverage))
+    return out
 
 
 def plot(report: Report, path=None):

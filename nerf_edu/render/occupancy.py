@@ -50,6 +50,7 @@ __all__ = [
     "PackedRender",
     "PackedSamples",
     "composite_packed",
+    "grid_coverage",
     "march_rays",
     "n_cascades_for",
     "render_packed",
@@ -243,6 +244,35 @@ class OccupancyGrid(nn.Module):
         self.n_updates += 1
         return {"cells_evaluated": evaluated, "threshold": thr,
                 "fraction_occupied": self.fraction_occupied()}
+
+
+@torch.no_grad()
+def grid_coverage(grid: OccupancyGrid, density_fn: DensityFn, step_size: float, *,
+                  points_per_cell: int = 32, cascade: int = 0,
+                  generator: torch.Generator | None = None, chunk: int = 2**18) -> dict:
+    r"""How well ``grid`` marks what matters, measured with ``points_per_cell`` fresh random
+    points in every cell of ``cascade`` (far more than the one point per cell an update takes):
+    ``cells_that_matter`` — cells whose largest measured :math:`\sigma\Delta t` exceeds the
+    grid's threshold; ``missed_cells`` — the fraction of those the grid leaves unmarked (the
+    marcher skips them); ``missed_points`` — the fraction of the points whose
+    :math:`\sigma\Delta t` exceeds the threshold that lie in unmarked cells (for a field
+    with an exponential density every point has :math:`\sigma > 0`; these are the points
+    whose density counts)."""
+    n = grid.n_cells
+    cells = torch.arange(n, device=grid.values.device).repeat(points_per_cell)
+    points = grid.cell_points(cascade, cells, generator)
+    sigma = torch.cat([density_fn(points[i:i + chunk]).reshape(-1).float()
+                       for i in range(0, points.shape[0], chunk)])
+    thickness = torch.nan_to_num(sigma * step_size, nan=0.0).clamp(min=0)
+    best = torch.zeros(n, device=thickness.device).scatter_reduce_(0, cells, thickness, "amax")
+    threshold = grid.threshold_value()
+    matter = best > threshold
+    marked = grid.occupied[cascade]
+    positive = thickness > threshold
+    return {"cells_that_matter": int(matter.sum()),
+            "missed_cells": float((matter & ~marked).sum()) / max(1, int(matter.sum())),
+            "missed_points": float((positive & ~marked[cells]).sum())
+            / max(1, int(positive.sum()))}
 
 
 # --------------------------------------------------------------------------------------------
