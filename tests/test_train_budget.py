@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from nerf_edu.data import load_transforms, write_scene
+from nerf_edu.run.schedule import learning_rate
 from nerf_edu.train import TrainConfig, latest_checkpoint, load_checkpoint, train
-from nerf_edu.train.trainer import BUDGET_RAYS, learning_rate, next_batch_rays, pixel_stride
+from nerf_edu.train.trainer import BUDGET_RAYS, next_batch_rays, pixel_stride
 
 SMALL_HASH = {"encoding": {"otype": "HashGrid", "n_levels": 4, "n_features_per_level": 2,
                            "log2_hashmap_size": 12, "base_resolution": 8,

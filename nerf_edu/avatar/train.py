@@ -61,6 +61,7 @@ from nerf_edu.run.runs import (
     undo_new_run,
     write_png,
 )
+from nerf_edu.run.schedule import learning_rate
 
 __all__ = [
     "AvatarData",
@@ -298,11 +299,6 @@ class AvatarResult:
 
     def report(self) -> Report:
         return Report("avatar-train", list(self.history))
-
-
-def learning_rate(config: AvatarConfig, step: int) -> float:
-    r""":math:`\eta_s = \eta_0(\eta_f/\eta_0)^{s/S}`."""
-    return config.lr * (config.lr_final / config.lr) ** (min(step, config.steps) / config.steps)
 
 
 def draw_batch(config: AvatarConfig, store: FrameStore, batch_rays: int,

@@ -48,6 +48,7 @@ from nerf_edu.run.runs import (
     take_step,
     write_png,
 )
+from nerf_edu.run.schedule import learning_rate
 from nerf_edu.train.config import TrainConfig
 from nerf_edu.train.models import check_model, model_spec, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
@@ -122,16 +123,6 @@ def build_fields(config: TrainConfig, aabb: torch.Tensor, aabb_scale: float = 1.
         return model_spec(config.model).build(config, aabb, aabb_scale)
     except ValueError as err:
         raise TrainError(f"field: {err}") from None
-
-
-def learning_rate(config: TrainConfig, step: int, seconds: float = 0.0) -> float:
-    r"""Exponential decay :math:`\eta = \eta_0 (\eta_f/\eta_0)^{p}` (NeRF's schedule), with
-    :math:`p = s/S` the fraction of the steps done — or, with a time budget
-    (``max_seconds``), the larger of that and the fraction of the seconds spent."""
-    done = min(step, config.steps) / config.steps
-    if config.max_seconds is not None:
-        done = max(done, min(1.0, seconds / config.max_seconds))
-    return config.lr * (config.lr_final / config.lr) ** done
 
 
 def next_batch_rays(budget: int, samples: int, rays: int) -> int:
