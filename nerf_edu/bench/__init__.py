@@ -20,9 +20,9 @@ TOPICS: dict[str, str] = {
     "quadrature": "Chapter 2: quadrature rules, stability, speed, early termination",
     "encoding": "Chapter 3: spectral bias: 1D/2D fits with no encoding and with L = 2..10",
     "sampling": "Chapter 4: sample_pdf vs its pdf (KS test), its samples/s, NeRF's sampler",
-    "fox": "Chapter 4: NeRF on the real fox capture (instant-ngp form), PSNR vs CPU time",
-    "grids": "Chapters 5-6: hash/voxel encoding samples/s, collisions vs T, memory, Fig. 2 fits",
-    "skip": "Chapter 6: occupancy grid and early termination: samples/ray, s/step, PSNR",
+    "fox": "Chapters 4-6: ngp and nerf on the real fox capture, time budget, PSNR vs seconds",
+    "grids": "Chapters 5-6: hash encodings (fused vs torch) samples/s, collisions, memory, Fig. 2",
+    "skip": "Chapter 6: occupancy grid and early termination: samples/ray, s/step, PSNR, misses",
     "avatar": "Chapter 7: nearest triangle vs brute force, mesh-distance skip, PSNR vs time",
 }
 
