@@ -18,6 +18,13 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 ROOT = Path(__file__).resolve().parents[1]
+
+#: A hash-grid field small enough for a trainer test to run in seconds (4 levels, T = 2^12,
+#: 32-wide MLPs); the grid-model tests of the trainer share it.
+SMALL_HASH = {"encoding": {"otype": "HashGrid", "n_levels": 4, "n_features_per_level": 2,
+                           "log2_hashmap_size": 12, "base_resolution": 8,
+                           "per_level_scale": 2.0},
+              "density_mlp": {"width": 32, "depth": 1}, "color_mlp": {"width": 32, "depth": 1}}
 SHARED_DATA = Path(os.environ.get("NERF_EDU_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 

@@ -25,15 +25,18 @@ TEXT = [p for part in ("nerf_edu", "tests", "chapters", "book", ".ci") for p in
         and "__pycache__" not in p.parts] + [PROJECT / "README.md", PROJECT / "pyproject.toml"]
 
 
+#: Names of design notes and scratch folders that live outside the repository (assembled, so
+#: that this file does not spell them itself).
+OUTSIDE = tuple(stem + ".md" for stem in ("DESIGN", "STYLE")) + ("/" + "work/", "tmp" + "-notes")
+
+
 @pytest.mark.parametrize("path", TEXT, ids=lambda p: str(p.relative_to(PROJECT)))
 def test_the_project_cites_nothing_outside_it(path):
     """The architecture is written down in book/architecture.md; no file points at design notes
     or scratch folders that live outside the repository (the reference data in ../shared/data
     is read, never cited as documentation)."""
     text = path.read_text(encoding="utf-8", errors="replace")
-    for outside in ("DESIGN.md", "STYLE.md", "/work/", "tmp-notes"):
-        if path.name == "test_source_text.py":
-            continue
+    for outside in OUTSIDE:
         assert outside not in text, f"{path.relative_to(PROJECT)} cites {outside!r}"
 
 

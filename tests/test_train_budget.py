@@ -12,11 +12,8 @@ from nerf_edu.data import load_transforms, write_scene
 from nerf_edu.run.schedule import learning_rate
 from nerf_edu.train import TrainConfig, latest_checkpoint, load_checkpoint, train
 from nerf_edu.train.trainer import BUDGET_RAYS, next_batch_rays, pixel_stride
+from tests.conftest import SMALL_HASH
 
-SMALL_HASH = {"encoding": {"otype": "HashGrid", "n_levels": 4, "n_features_per_level": 2,
-                           "log2_hashmap_size": 12, "base_resolution": 8,
-                           "per_level_scale": 2.0},
-              "density_mlp": {"width": 32, "depth": 1}, "color_mlp": {"width": 32, "depth": 1}}
 TINY = dict(model="ngp", field=SMALL_HASH, batch_rays=64, lr=1e-2, lr_final=1e-2,
             step_size=0.08, grid_resolution=16, grid_every=4, eval_views=1, chunk_rays=4096,
             device="cpu")

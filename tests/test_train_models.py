@@ -15,11 +15,8 @@ from nerf_edu.train import MODELS, TrainConfig, evaluate_run, latest_checkpoint,
 from nerf_edu.train import train as train_run
 from nerf_edu.train.models import REGISTRY, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
+from tests.conftest import SMALL_HASH
 
-SMALL_HASH = {"encoding": {"otype": "HashGrid", "n_levels": 4, "n_features_per_level": 2,
-                           "log2_hashmap_size": 12, "base_resolution": 8,
-                           "per_level_scale": 2.0},
-              "density_mlp": {"width": 32, "depth": 1}, "color_mlp": {"width": 32, "depth": 1}}
 SMALL_VOXEL = {"encoding": {"otype": "VoxelGrid", "resolution": 24, "n_features": 4},
                "density_mlp": {"width": 32, "depth": 1}, "color_mlp": {"width": 32, "depth": 1}}
 # constant lr 1e-2 (instant-ngp's), coarse marching step and grid: a few seconds per run
