@@ -9,12 +9,12 @@ from nerf_edu.avatar.bvh import BVH_BACKENDS
 from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M
 from nerf_edu.avatar.field import CONDITIONING
 from nerf_edu.run.config import (
-    JsonConfig,
-    check_device,
+    RunConfig,
     check_positive_ints,
     check_positive_numbers,
     check_scene_size,
 )
+from nerf_edu.run.result import RunError
 
 __all__ = ["AVATAR_MODELS", "RESUMABLE", "AvatarConfig", "AvatarError"]
 
@@ -27,12 +27,12 @@ RESUMABLE = {"steps", "device", "eval_every", "eval_frames", "checkpoint_every",
              "keep_checkpoints", "workers", "lr", "batch_rays", "cache_mb", "nearest"}
 
 
-class AvatarError(ValueError):
+class AvatarError(RunError):
     """A run cannot start or continue as asked; the message says what to change."""
 
 
 @dataclass
-class AvatarConfig(JsonConfig):
+class AvatarConfig(RunConfig):
     """Everything that defines an avatar run. The defaults are the main job (`nerf-edu train`):
     the built-in head at 128 px, 100 frames, of which the last tenth are the test split.
 
@@ -43,35 +43,28 @@ class AvatarConfig(JsonConfig):
     first use and kept within ``cache_mb`` megabytes; ``workers`` threads read frame files in
     the background; ``nearest`` picks the nearest-triangle index (``auto``: Warp on CUDA when
     installed, else libigl). ``eval_frames``: test frames scored at each periodic evaluation
-    (evenly spaced; 0 = all); the final evaluation scores them all.
+    (evenly spaced; 0 = all); the final evaluation scores them all. The options every run has
+    (data — an INSTA folder, None for the built-in head —, model, field, steps, lr, seed,
+    device, checkpoints) come from :class:`~nerf_edu.run.config.RunConfig`.
     """
 
-    data: str | None = None
-    allow_outside_paths: bool = False
     scene_size: int = 128
     scene_frames: int = 100
     scene_test: int | None = None
     model: str = "avatar"
     expression: str = "mouth"
-    field: dict | None = None
     n_samples: int = 32
     threshold: float = INSTA_DISTANCE_THRESHOLD_M
     train_frames: int | None = None
-    steps: int = 1000
     batch_rays: int = 2048
     frames_per_step: int = 8
-    lr: float = 1e-2
-    lr_final: float = 1e-3
     huber_delta: float = 0.1
     mask_weight: float = 0.1
     random_background: bool = True
     jitter: bool = True
-    seed: int = 0
-    device: str = "auto"
     eval_every: int = 250
     eval_frames: int = 4
     checkpoint_every: int = 250
-    keep_checkpoints: int = 2
     workers: int = 1
     band_cell: float = 0.01
     occlusion: bool = True
@@ -89,11 +82,10 @@ class AvatarConfig(JsonConfig):
         for name in ("train_frames", "scene_test"):
             if getattr(self, name) is not None:
                 check_positive_ints(self, (name,))
-        check_positive_ints(self, ("scene_frames", "n_samples", "steps", "batch_rays",
-                                   "frames_per_step", "eval_every", "checkpoint_every",
-                                   "keep_checkpoints"))
+        self.check_run_options()
+        check_positive_ints(self, ("scene_frames", "n_samples", "frames_per_step"))
         check_scene_size("scene_size", self.scene_size)
-        check_positive_numbers(self, ("lr", "lr_final", "threshold", "huber_delta", "band_cell",
+        check_positive_numbers(self, ("threshold", "huber_delta", "band_cell",
                                       "cache_mb"))
         if self.model not in AVATAR_MODELS:
             raise ValueError(f"model: must be one of {AVATAR_MODELS}, got {self.model!r}; use "
@@ -107,7 +99,6 @@ class AvatarConfig(JsonConfig):
         if self.scene_frames < self.n_scene_test + 3:
             raise ValueError(f"scene_frames: needs at least scene_test + 3 = "
                              f"{self.n_scene_test + 3} frames (train, val, test); raise it")
-        check_device(self.device)
 
     @property
     def n_scene_test(self) -> int:

@@ -36,6 +36,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -50,6 +51,7 @@ from nerf_edu.instrument import Report, Stopwatch, progress, record
 from nerf_edu.run.checkpoint import save_checkpoint
 from nerf_edu.run.device import resolve_device
 from nerf_edu.run.metrics import psnr, ssim
+from nerf_edu.run.result import RunResult
 from nerf_edu.run.runs import (
     StepGuard,
     lock_run_dir,
@@ -278,27 +280,18 @@ class FrameRenders:
 
 
 @dataclass
-class AvatarResult:
-    """What :func:`train_avatar` returns: config, evaluation history (instrument records),
-    the field, the run folder, the data (``train``, ``test`` frame stores, reusable by another
-    run on the same frames), training seconds, seconds from the call to the first step, and
-    the files of the final evaluation's renders (``RUN/renders/test``: PNGs, then the GIF)."""
+class AvatarResult(RunResult):
+    """What :func:`train_avatar` returns: a :class:`~nerf_edu.run.result.RunResult` (config,
+    evaluation history, run folder, training seconds) plus the field, the data (``train``,
+    ``test`` frame stores, reusable by another run on the same frames), the seconds from the
+    call to the first step, and the files of the final evaluation's renders
+    (``RUN/renders/test``: PNGs, then the GIF)."""
 
-    config: AvatarConfig
-    history: list[dict]
-    field: AvatarField
-    run_dir: Path | None
+    field: AvatarField | None = None
     data: AvatarData | None = dataclasses.field(repr=False, default=None)
-    train_seconds: float = 0.0
     first_step_seconds: float = 0.0
     renders: list[Path] = dataclasses.field(default_factory=list)
-
-    @property
-    def final(self) -> dict:
-        return self.history[-1] if self.history else {}
-
-    def report(self) -> Report:
-        return Report("avatar-train", list(self.history))
+    report_name: ClassVar[str] = "avatar-train"
 
 
 def draw_batch(config: AvatarConfig, store: FrameStore, batch_rays: int,
@@ -444,5 +437,5 @@ def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume:
         if run_dir is not None:
             Report("avatar-train", history).to_json(run_dir / "metrics.json")
     train.frames.close()
-    return AvatarResult(config, history, field, run_dir, data, train_seconds,
-                        first_step or 0.0, render_paths)
+    return AvatarResult(config, history, run_dir, train_seconds, field=field, data=data,
+                        first_step_seconds=first_step or 0.0, renders=render_paths)

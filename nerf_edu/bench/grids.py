@@ -11,27 +11,34 @@ Records (one per measured point):
 - ``kind="memory"``: parameters and bytes of a dense grid against resolution, beside the hash
   grid's, which stops growing at L·T·F;
 - ``kind="fit"``: the Fig. 2 comparison on the built-in scene — frequency encoding + MLP, dense
-  grid, hash grid, hash grid with a larger table — PSNR against seconds and steps, from
-  :func:`fit_field`, the short training loop shared with ``bench skip``.
+  grid, hash grid, hash grid with a larger table — PSNR against seconds and steps, each field
+  trained by the trainer itself (:class:`~nerf_edu.train.Training`, ``nerf-edu train``'s
+  settings: :func:`fit_config`), interleaved one step each (:func:`fit_interleaved`, which
+  ``bench skip`` and Chapter 5 use too).
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 
 from nerf_edu import kernels
-from nerf_edu.fields import HashGrid, NeRFField, NGPField, VoxelField, VoxelGrid
+from nerf_edu.fields import HashGrid, VoxelGrid
 from nerf_edu.fields.hashgrid import HASH_IMPLEMENTATIONS
 from nerf_edu.instrument import Report, Stopwatch, measure, progress, record
-from nerf_edu.render.occupancy import OccupancyGrid, render_packed, render_packed_image
+from nerf_edu.render.occupancy import render_packed_image
 
 __all__ = [
     "COLUMNS",
+    "FAST_STEPS",
     "FIG2_MODELS",
+    "GRID_LR",
+    "MLP_LR",
+    "MLP_FIELD",
     "NGP_HASH",
     "bench_fig2",
     "bench_log2t",
@@ -39,8 +46,11 @@ __all__ = [
     "bench_collisions",
     "bench_encoding_speed",
     "bench_memory",
-    "build_model",
+    "changed_options",
+    "fit_config",
     "fit_field",
+    "fit_interleaved",
+    "fit_scene",
     "plot",
     "plot_fits",
     "render_view",
@@ -145,43 +155,102 @@ def bench_memory(resolutions=(16, 32, 64, 128, 256, 512), n_features: int = 4) -
 
 
 # --------------------------------------------------------------------------------------------
-# Training on the built-in scene (Fig. 2) — the short loop `bench skip` shares
+# Training on the built-in scene (Fig. 2, Chapter 5): the trainer's own steps
 # --------------------------------------------------------------------------------------------
 
-#: The Fig. 2 contenders on the CPU: name -> (kind, config). Parameter counts are printed by
-#: the bench; "frequency" is NeRF's field with its positional encoding (Chapter 3).
-FIG2_MODELS: dict[str, tuple[str, dict]] = {
-    "frequency + MLP": ("nerf", {
-        "pos_encoding": {"otype": "Frequency", "n_frequencies": 8},
-        "dir_encoding": {"otype": "SphericalHarmonics", "degree": 4},
-        "mlp": {"width": 192, "depth": 5, "skips": [2], "density_activation": "softplus"}}),
+#: Learning rates of the fits: the grids train at instant-ngp's 1e-2; an MLP behind the
+#: frequency encoding diverges at that and at the CLI's default 5e-3 (held-out PSNR 8.5 →
+#: 1.2 dB after ~45 steps, loss 0.05 → 0.29, measured at 32 px) and learns fastest at 2e-3 of
+#: {5e-3, 2e-3, 1e-3}. Each decays tenfold over the run, as in ``nerf-edu train``.
+GRID_LR, MLP_LR = 1e-2, 2e-3
+
+#: The Fig. 2 contenders: name -> (``--model``, ``--field``, other options) of ``nerf-edu
+#: train``. Only the field (and its learning rate) differs — instant-ngp's protocol: the same
+#: network behind each encoding, and, for the frequency encoding, a larger MLP. Everything
+#: else is the trainer's default for ``--model ngp``: renderer, occupancy grid (updated every
+#: 16 steps), step size (diagonal / 256), Adam and the decaying schedule.
+FIG2_MODELS: dict[str, tuple[str, dict, dict]] = {
+    "frequency + MLP": ("ngp", {"encoding": {"otype": "Frequency", "n_frequencies": 8},
+                                "density_mlp": {"width": 224, "depth": 5}}, {"lr": MLP_LR}),
     "dense grid 40^3": ("voxel", {
-        "encoding": {"otype": "VoxelGrid", "resolution": 40, "n_features": 4}}),
+        "encoding": {"otype": "VoxelGrid", "resolution": 40, "n_features": 4}},
+        {"lr": GRID_LR}),
     "hash T=2^14": ("ngp", {"encoding": {**NGP_HASH, "n_levels": 8, "log2_hashmap_size": 14,
-                                         "per_level_scale": 1.5}}),
+                                         "per_level_scale": 1.5}}, {"lr": GRID_LR}),
     "hash T=2^17": ("ngp", {"encoding": {**NGP_HASH, "n_levels": 8, "log2_hashmap_size": 17,
-                                         "per_level_scale": 1.5}}),
+                                         "per_level_scale": 1.5}}, {"lr": GRID_LR}),
 }
 
-
-def build_model(kind: str, config: Mapping[str, Any], aabb: torch.Tensor, seed: int = 0
-                ) -> torch.nn.Module:
-    """``"nerf"`` → :class:`NeRFField` (aabb to [−1, 1]³), ``"ngp"`` → :class:`NGPField`,
-    ``"voxel"`` → :class:`VoxelField` (aabb to [0, 1]³), initialised from ``seed`` (the global
-    random state is left as it was)."""
-    cfg = {**config, "aabb": [list(map(float, c)) for c in aabb]}
-    classes = {"nerf": NeRFField, "ngp": NGPField, "voxel": VoxelField}
-    if kind not in classes:
-        raise ValueError(f"build_model: kind must be one of {sorted(classes)}, got {kind!r}")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return classes[kind].from_config(cfg)
+#: Steps of the fits in FAST mode (the full runs: Fig. 2 600, Chapter 5 500, log2 T 400).
+FAST_STEPS = 120
 
 
-def _density_fn(field):
-    if hasattr(field, "density"):
-        return field.density
-    return lambda x: field(x, torch.zeros_like(x))[0]
+def fit_config(model: str, field: Mapping[str, Any], *, steps: int, fast: bool = False,
+               **options: Any):
+    """The :class:`~nerf_edu.train.TrainConfig` of one benchmark fit: ``nerf-edu train
+    --model MODEL --field FIELD --steps STEPS`` on the built-in ``shapes`` scene (32 px in FAST
+    mode, else the default 64), a batch of 128 rays in FAST mode (else the default 256), one
+    validation view scored 8 times over the run, ``options`` on top; every other option is
+    the CLI's default."""
+    from nerf_edu.train import TrainConfig
+
+    settings = dict(model=model, field=copy.deepcopy(dict(field)), steps=steps,
+                    scene="shapes", scene_size=32 if fast else 64,
+                    batch_rays=128 if fast else 256, eval_every=max(1, steps // 8),
+                    eval_views=1, checkpoint_every=steps)
+    return TrainConfig(**{**settings, **options})
+
+
+def changed_options(config) -> dict:
+    """The options of ``config`` that differ from ``TrainConfig()``'s (``field`` as given)."""
+    from nerf_edu.train import TrainConfig
+
+    default = TrainConfig(model=config.model).to_dict()
+    return {k: v for k, v in config.to_dict().items() if v != default[k] or k == "model"}
+
+
+def fit_interleaved(configs: Mapping[str, Any], data, desc: str = "fits"
+                    ) -> tuple[list[dict], dict]:
+    """Train each of ``configs`` (name -> TrainConfig) on ``data`` with the trainer
+    (:class:`~nerf_edu.train.Training`), one step of each in turn, so that a change of the
+    machine's load during the run slows all of them alike and the ratios of their training
+    times are measured in one run. Each run is exactly what ``train(config)`` gives: its
+    random draws come from its own generator.
+
+    Returns ``(records, runs)``: one record per evaluation, in the order of ``configs`` — the
+    trainer's metrics record (``seconds`` and ``cpu_seconds`` of the steps so far, ``psnr``,
+    ``samples_per_ray``, …) with ``method`` the name, ``steps``, ``params``, ``kind="fit"``,
+    ``samples`` per ray and ``options`` (the non-default options) — and the
+    :class:`~nerf_edu.train.Training` of each name (its trained fields)."""
+    from nerf_edu.train import Training
+
+    runs = {name: Training(cfg, dataset=data) for name, cfg in configs.items()}
+    steps = {name: run.steps() for name, run in runs.items()}
+    records: dict[str, list[dict]] = {name: [] for name in runs}
+    with progress(total=sum(cfg.steps for cfg in configs.values()), desc=desc) as bar:
+        while steps:
+            for name in list(steps):
+                step = next(steps[name], None)
+                if step is None:
+                    del steps[name]
+                    continue
+                bar.update(1)
+                if step.evaluation is not None:
+                    records[name].append(_fit_record(name, step.evaluation, runs[name]))
+    return [r for name in runs for r in records[name]], runs
+
+
+def _fit_record(name: str, evaluation: dict, run) -> dict:
+    field = run.fields["field"]
+    return {**evaluation, "method": name, "kind": "fit", "steps": evaluation["step"],
+            "samples": evaluation["samples_per_ray"],
+            "params": sum(p.numel() for p in field.parameters()),
+            "options": changed_options(run.config)}
+
+
+def fit_field(config, data) -> list[dict]:
+    """The evaluation records of one config trained alone (:func:`fit_interleaved`)."""
+    return fit_interleaved({"fit": config}, data, desc=config.method)[0]
 
 
 def render_view(field, origins, directions, aabb, *, step_size, grid=None, epsilon=1e-4,
@@ -189,133 +258,9 @@ def render_view(field, origins, directions, aabb, *, step_size, grid=None, epsil
     """Render an image's rays (H, W, 3) through
     :func:`~nerf_edu.render.occupancy.render_packed_image`: ``(rgb (H, W, 3), samples)``."""
     out = render_packed_image(field, origins, directions, aabb, step_size=step_size, grid=grid,
-                              epsilon=epsilon, density_fn=_density_fn(field),
+                              epsilon=epsilon, density_fn=field.density,
                               background=background, chunk=chunk)
     return out.rgb, out.samples
-
-
-def fit_steps(
-    field: torch.nn.Module,
-    data,
-    *,
-    steps: int,
-    method: str,
-    batch_rays: int = 1024,
-    lr: float = 1e-2,
-    step_size: float | None = None,
-    use_grid: bool = True,
-    epsilon: float = 0.0,
-    grid_resolution: int = 32,
-    grid_every: int = 8,
-    aabb_scale: float = 1.0,
-    eval_every: int | None = None,
-    eval_views: int = 1,
-    seed: int = 0,
-    show_progress: bool = True,
-) -> Iterator[dict | None]:
-    """Train ``field`` on ``data`` (a :class:`nerf_edu.data.Dataset`) with the packed renderer:
-    sample rays → march (occupancy grid when ``use_grid``) → terminate early (``epsilon``) →
-    query field → composite → MSE → Adam step; the grid is updated every ``grid_every`` steps
-    (over all cells during its first 256 steps, instant-ngp's warm-up). Evaluates PSNR on
-    ``eval_views`` held-out views every ``eval_every`` steps (and at the end); returns one
-    record per evaluation with ``seconds`` (training time only; ``cpu_seconds`` the CPU time the
-    process spent in those steps, all threads), ``steps``, ``psnr``,
-    ``samples`` per ray and ``params``.
-
-    ``aabb_scale`` > 1 (a real capture such as the fox) gives the occupancy grid instant-ngp's
-    cascades. ``step_size`` defaults to the box diagonal / 96. Defaults chosen for short CPU
-    runs: the grid is updated every 8 steps (instant-ngp: 16), and early termination is off
-    (``epsilon=0``): its density-only pass costs about as much as it saves while the field is
-    still semi-transparent (``bench skip`` measures it).
-
-    A generator: it yields after every step — the evaluation record after an evaluation, else
-    None — so that :func:`fit_interleaved` can take several fields one step at a time.
-    :func:`fit_field` runs it to the end and returns the records.
-    """
-    from nerf_edu.run.metrics import psnr
-    from nerf_edu.train.rendering import ray_bounds
-
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    aabb, bg = data.aabb, data.background
-    step_size = step_size or float((aabb[1] - aabb[0]).norm()) / 96
-    grid = (OccupancyGrid.for_scene(aabb, aabb_scale, resolution=grid_resolution)
-            if use_grid else None)
-    origins, directions, colors = data.train.all_rays()
-    near, far = ray_bounds(origins, directions, aabb, 0.05)
-    if hasattr(field, "param_groups"):
-        optimizer = torch.optim.Adam(field.param_groups(lr), betas=(0.9, 0.99), eps=1e-15)
-    else:
-        optimizer = torch.optim.Adam(field.parameters(), lr=lr)
-    density = _density_fn(field)
-    params = sum(p.numel() for p in field.parameters())
-    eval_every = eval_every or steps
-    seconds, cpu_seconds, samples_since, rays_since = 0.0, 0.0, 0, 0
-    for step in progress(range(1, steps + 1), desc=method, disable=not show_progress):
-        with Stopwatch() as sw:
-            if grid is not None and (step - 1) % grid_every == 0:
-                grid.update(step, density, step_size, generator=gen)
-            idx = torch.randint(origins.shape[0], (batch_rays,), generator=gen)
-            out = render_packed(field, origins[idx], directions[idx], near[idx], far[idx],
-                                step_size=step_size, grid=grid, epsilon=epsilon,
-                                density_fn=density, background=bg)
-            loss = torch.mean((out.rgb - colors[idx]) ** 2)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-        seconds += sw.seconds
-        cpu_seconds += sw.cpu_seconds
-        samples_since += out.samples_evaluated
-        rays_since += batch_rays
-        if step % eval_every == 0 or step == steps:
-            field.eval()
-            scores = []
-            for v in range(min(eval_views, len(data.val))):
-                o, d = data.val.rays(v)
-                rgb, _ = render_view(field, o, d, aabb, step_size=step_size, grid=grid,
-                                     epsilon=epsilon, background=bg)
-                scores.append(psnr(rgb, data.val.images[v]))
-            field.train()
-            samples = samples_since / max(1, rays_since)
-            samples_since = rays_since = 0
-            yield record(method, seconds=seconds, cpu_seconds=cpu_seconds,
-                         psnr=float(sum(scores) / len(scores)),
-                         steps=step, params=params, kind="fit", samples=samples,
-                         loss=loss.item(), fraction_occupied=(
-                             grid.fraction_occupied() if grid is not None else 1.0))
-        else:
-            yield None
-
-
-def fit_field(field: torch.nn.Module, data, **kwargs) -> list[dict]:
-    """Train ``field`` on ``data`` (:func:`fit_steps`, same arguments) and return one record
-    per evaluation."""
-    return [r for r in fit_steps(field, data, **kwargs) if r is not None]
-
-
-def fit_interleaved(jobs: Sequence[tuple[torch.nn.Module, dict]], data,
-                    desc: str = "fits") -> list[dict]:
-    """Train several fields on ``data`` one step each in turn (``jobs``: ``(field, kwargs of
-    fit_steps)``), so that a change of the machine's load during the run slows all of them
-    alike and the ratios of their training times are measured in one run. Records of each job
-    in the order of ``jobs``; each run is what :func:`fit_field` gives up to the interleaving of
-    the global random stream (deterministic for a given list of jobs)."""
-    runs = [fit_steps(field, data, **{**kw, "show_progress": False}) for field, kw in jobs]
-    histories: list[list[dict]] = [[] for _ in runs]
-    active = list(range(len(runs)))
-    total = sum(int(kw["steps"]) for _, kw in jobs)
-    with progress(total=total, desc=desc) as bar:
-        while active:
-            for i in list(active):
-                try:
-                    rec = next(runs[i])
-                except StopIteration:
-                    active.remove(i)
-                    continue
-                bar.update(1)
-                if rec is not None:
-                    histories[i].append(rec)
-    return [r for h in histories for r in h]
 
 
 def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds") -> float:
@@ -335,17 +280,21 @@ def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds")
 
 def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None = None,
                steps: int | None = None, scene_size: int | None = None) -> list[dict]:
-    """The Fig. 2 comparison on the built-in ``shapes`` scene, all through one renderer
-    (same rays, samples, occupancy grid and early termination), so only the field differs."""
-    data = _scene(fast, scene_size)
-    steps = steps or (40 if fast else 600)
-    jobs = [(build_model(kind, cfg, data.aabb),
-             dict(steps=steps, method=name, lr=5e-3 if kind == "nerf" else 1e-2,
-                  batch_rays=256 if fast else 1024, eval_every=max(1, steps // 8)))
-            for name, (kind, cfg) in (models or FIG2_MODELS).items()]
-    out = fit_interleaved(jobs, data, desc="Fig. 2 (interleaved)")
-    target = max(r["psnr"] for r in out if r["method"] == next(iter(models or FIG2_MODELS)))
-    for name in dict.fromkeys(r["method"] for r in out):
+    """The Fig. 2 comparison on the built-in ``shapes`` scene: each of ``models`` (default
+    :data:`FIG2_MODELS`) trained by the trainer with ``nerf-edu train``'s settings
+    (:func:`fit_config`), interleaved; the last record of each gets the training time
+    (``time_to_frequency_psnr``), CPU time and steps it took to reach the first model's final
+    PSNR."""
+    data = fit_scene(fast, scene_size)
+    steps = steps or (FAST_STEPS if fast else 600)
+    models = models or FIG2_MODELS
+    configs = {name: fit_config(model, field, steps=steps, fast=fast,
+                                scene_size=scene_size or (32 if fast else 64), **options)
+               for name, (model, field, options) in models.items()}
+    out, _ = fit_interleaved(configs, data, desc="Fig. 2 (interleaved)")
+    first = next(iter(models))
+    target = max(r["psnr"] for r in out if r["method"] == first)
+    for name in models:
         hist = [r for r in out if r["method"] == name]
         hist[-1]["time_to_frequency_psnr"] = time_to_reach(hist, target)
         hist[-1]["cpu_time_to_frequency_psnr"] = time_to_reach(hist, target, key="cpu_seconds")
@@ -353,57 +302,61 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None
     return out
 
 
-def _scene(fast: bool, scene_size: int | None = None):
+def fit_scene(fast: bool, scene_size: int | None = None):
+    """The built-in ``shapes`` scene the fits train on (32 px in FAST mode, else 64)."""
     from nerf_edu.train import TrainConfig, load_dataset
 
     return load_dataset(TrainConfig(scene="shapes", scene_size=scene_size or (32 if fast else 64)))
 
 
+#: Chapter 5's MLP: Chapter 3's positional encoding (6 octaves) and a 64 × 4 MLP, in the
+#: network and renderer the grids use (``nerf-edu train --model ngp --field ...``).
+MLP_FIELD = {"encoding": {"otype": "Frequency", "n_frequencies": 6},
+             "density_mlp": {"width": 64, "depth": 4}}
+
+
 def bench_voxel_vs_mlp(fast: bool = False, resolutions=None, steps: int | None = None
                        ) -> list[dict]:
-    """Chapter 5: a :class:`VoxelField` at several resolutions against Chapter 3's NeRF MLP
-    (the trainer's default field: 6 frequencies, 64×4) on the built-in scene, same renderer,
-    rays and steps. One record per evaluation (``kind="fit"``) plus ``resolution``,
-    ``grid_bytes`` (the grid's parameters) and ``seconds_per_step``."""
-    from nerf_edu.train import TrainConfig
-
-    data = _scene(fast)
-    steps = steps or (60 if fast else 500)
+    """Chapter 5: ``nerf-edu train --model voxel`` at several resolutions against an MLP field
+    (:data:`MLP_FIELD`, ``--model ngp`` with the frequency encoding) on the built-in scene:
+    the trainer's steps and settings, only the field differs. One record per evaluation
+    (``kind="fit"``; learning rates :data:`GRID_LR` and :data:`MLP_LR`) plus ``resolution``,
+    ``grid_bytes`` (the grid's parameters) and
+    ``seconds_per_step``."""
+    data = fit_scene(fast)
+    steps = steps or (FAST_STEPS if fast else 500)
     resolutions = resolutions or ((8, 16, 32) if fast else (8, 16, 32, 64, 96))
-    runs = [(f"voxel {n}^3", "voxel", {"encoding": {"otype": "VoxelGrid", "resolution": n,
-                                                    "n_features": 4}}, n) for n in resolutions]
-    runs.append(("MLP (Chapter 3)", "nerf", TrainConfig().field_config(), None))
-    out = []
-    for name, kind, cfg, n in runs:
-        field = build_model(kind, cfg, data.aabb)
-        hist = fit_field(field, data, steps=steps, method=name, lr=5e-3 if kind == "nerf"
-                         else 1e-2, batch_rays=256 if fast else 1024,
-                         eval_every=max(1, steps // 4))
-        grid_bytes = field.encoding.memory_bytes() if kind == "voxel" else 0
+    configs = {f"voxel {n}^3": fit_config("voxel", {"encoding": {
+        "otype": "VoxelGrid", "resolution": n, "n_features": 4}}, steps=steps, fast=fast,
+        lr=GRID_LR) for n in resolutions}
+    configs["MLP (Chapter 3's encoding)"] = fit_config("ngp", MLP_FIELD, steps=steps, fast=fast,
+                                                       lr=MLP_LR)
+    out, runs = fit_interleaved(configs, data, desc="voxel vs MLP (interleaved)")
+    for name, run in runs.items():
+        enc = run.fields["field"].encoding
+        hist = [r for r in out if r["method"] == name]
         for r in hist:
-            r.update(resolution=n, grid_bytes=grid_bytes,
+            r.update(resolution=getattr(enc, "resolution", None),
+                     grid_bytes=enc.memory_bytes() if run.config.model == "voxel" else 0,
                      seconds_per_step=hist[-1]["seconds"] / steps)
-        out += hist
     return out
 
 
 def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None) -> list[dict]:
     """Chapter 6: PSNR against the table size, log2 T in 14…22, for the 8-level hash field of
     :data:`FIG2_MODELS` at equal steps (``kind="log2t"``, last evaluation of each)."""
-    data = _scene(fast)
-    steps = steps or (40 if fast else 400)
+    data = fit_scene(fast)
+    steps = steps or (FAST_STEPS if fast else 400)
     log2_sizes = log2_sizes or ((14, 18, 22) if fast else (14, 16, 18, 20, 22))
-    kind, cfg = FIG2_MODELS["hash T=2^14"]
-    fields = [build_model(kind, {**cfg, "encoding": {**cfg["encoding"],
-                                                     "log2_hashmap_size": log2}}, data.aabb)
-              for log2 in log2_sizes]
-    jobs = [(field, dict(steps=steps, method=f"hash T=2^{log2}",
-                         batch_rays=256 if fast else 1024, eval_every=steps))
-            for field, log2 in zip(fields, log2_sizes, strict=True)]
-    finals = fit_interleaved(jobs, data, desc="log2 T (interleaved)")
+    model, field, options = FIG2_MODELS["hash T=2^14"]
+    configs = {f"hash T=2^{log2}": fit_config(
+        model, {**field, "encoding": {**field["encoding"], "log2_hashmap_size": log2}},
+        steps=steps, fast=fast, eval_every=steps, **options) for log2 in log2_sizes}
+    out, runs = fit_interleaved(configs, data, desc="log2 T (interleaved)")
     return [{**rec, "kind": "log2t", "log2_hashmap_size": log2,
-             "table_params": field.encoding.n_params(), "seconds_per_step": rec["seconds"] / steps}
-            for rec, field, log2 in zip(finals, fields, log2_sizes, strict=True)]
+             "table_params": runs[rec["method"]].fields["field"].encoding.n_params(),
+             "seconds_per_step": rec["seconds"] / steps}
+            for rec, log2 in zip(out, log2_sizes, strict=True)]
 
 
 # --------------------------------------------------------------------------------------------

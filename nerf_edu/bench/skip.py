@@ -3,8 +3,9 @@
 Two switches: the occupancy grid (samples only in occupied cells) and early ray termination
 (ε = 1e−4: samples behind :math:`T < ε` dropped). Records:
 
-- ``kind="train"``: an NGP field trained on the built-in scene with both skips and with none,
-  at equal steps: seconds per step, samples evaluated per ray, held-out PSNR;
+- ``kind="train"``: an NGP field trained by the trainer (``nerf-edu train --model ngp``'s
+  settings) on the built-in scene with both skips and with none, at equal steps, interleaved:
+  seconds per step, samples evaluated per ray, held-out PSNR;
 - ``kind="render"``: the model trained with both skips, rendered on held-out views with each
   combination of switches (the grid: :data:`RENDER_GRID_UPDATES` full updates of the trained
   field's density): samples evaluated per ray (field queries, including the density
@@ -19,7 +20,14 @@ from __future__ import annotations
 
 import torch
 
-from nerf_edu.bench.grids import FIG2_MODELS, build_model, fit_field, render_view
+from nerf_edu.bench.grids import (
+    FAST_STEPS,
+    FIG2_MODELS,
+    fit_config,
+    fit_interleaved,
+    fit_scene,
+    render_view,
+)
 from nerf_edu.instrument import Report, Stopwatch, record
 from nerf_edu.render.occupancy import OccupancyGrid
 
@@ -37,28 +45,30 @@ SWITCHES = {"no skip": (False, 0.0), "occupancy grid": (True, 0.0),
 
 def run(fast: bool = False) -> Report:
     from nerf_edu.run.metrics import psnr
-    from nerf_edu.train import TrainConfig, load_dataset
+    from nerf_edu.train.models import GridModel
 
     report = Report("skip")
-    data = load_dataset(TrainConfig(scene="shapes", scene_size=32 if fast else 64))
-    steps = 40 if fast else 400
-    kind, cfg = FIG2_MODELS["hash T=2^14"]
-    trained = {}
-    for name in ("both", "no skip"):
-        use_grid, eps = SWITCHES[name]
-        field = build_model(kind, cfg, data.aabb)
-        hist = fit_field(field, data, steps=steps, method=f"train {name}", use_grid=use_grid,
-                         epsilon=eps, batch_rays=256 if fast else 1024, eval_every=steps)
-        last = hist[-1]
+    data = fit_scene(fast)
+    steps = FAST_STEPS if fast else 400
+    model, field, options = FIG2_MODELS["hash T=2^14"]
+    # the trainer with both skips and with none (`nerf-edu train --model ngp --epsilon 1e-4`
+    # against `--no-occupancy`), interleaved: their seconds per step measured in one run
+    configs = {f"train {name}": fit_config(model, field, steps=steps, fast=fast,
+                                           eval_every=steps, occupancy=use_grid, epsilon=eps,
+                                           **options)
+               for name, (use_grid, eps) in SWITCHES.items() if name in ("both", "no skip")}
+    out, runs = fit_interleaved(configs, data, desc="train with and without skipping")
+    for last in out:
+        use_grid, eps = runs[last["method"]].config.occupancy, runs[last["method"]].config.epsilon
         report.add({**last, "kind": "train", "grid": use_grid, "termination": eps,
                     "seconds_per_step": last["seconds"] / steps})
-        trained[name] = field
-    # the model trained with both skips, rendered with every combination of switches
-    field = trained["both"]
-    step_size = float((data.aabb[1] - data.aabb[0]).norm()) / 96
+    # the model trained with both skips, rendered with every combination of switches, at the
+    # trainer's step size
+    trained = runs["train both"]
+    field = trained.fields["field"]
+    step_size = GridModel.step_size(trained.config, trained.fields)
     # the grid from 16 updates of every cell, each at a fresh random point per cell: one update
-    # samples a single point per cell and misses thin occupied parts (at 64 px it cost 1.7 dB;
-    # 4 updates 0.2 dB, 16 none)
+    # samples a single point per cell and misses thin occupied parts (see kind="grid")
     grid = OccupancyGrid(data.aabb, resolution=32, warmup_steps=RENDER_GRID_UPDATES)
     generator = torch.Generator().manual_seed(0)
     for k in range(RENDER_GRID_UPDATES):

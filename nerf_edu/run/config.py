@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import TypeVar
 
-__all__ = ["MAX_SCENE_SIZE", "JsonConfig", "check_device", "check_positive_ints",
+__all__ = ["MAX_SCENE_SIZE", "JsonConfig", "RunConfig", "check_device", "check_positive_ints",
            "check_positive_numbers", "check_scene_size"]
 
 #: The largest built-in scene, in pixels per side (rendered procedurally on the CPU: 4096² px
@@ -115,3 +115,47 @@ class JsonConfig:
         except json.JSONDecodeError as err:
             raise ValueError(f"config: not valid JSON ({err.msg} at line {err.lineno})") from None
         return cls.from_dict(data)
+
+
+@dataclasses.dataclass
+class RunConfig(JsonConfig):
+    """The options every run has, whatever it trains; each trainer's config extends it with
+    its own (and its own defaults: a trainer re-declares a field to change its default).
+
+    data: the capture folder (None: the trainer's built-in scene, generated on first use);
+    allow_outside_paths: let the capture's files lie outside its folder; model: which model
+    the trainer builds; field: JSON merged into that model's field config; steps, batch_rays,
+    lr → lr_final (:mod:`nerf_edu.run.schedule`), seed (every random draw), device
+    (``auto | cpu | cuda[:N]``); eval_every, checkpoint_every and keep_checkpoints: how often
+    the run is measured and saved, and how many checkpoints it keeps.
+    """
+
+    data: str | None = None
+    allow_outside_paths: bool = False
+    model: str = ""
+    field: dict | None = None
+    steps: int = 1000
+    batch_rays: int = 256
+    lr: float = 1e-2
+    lr_final: float = 1e-3
+    seed: int = 0
+    device: str = "auto"
+    eval_every: int = 100
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 2
+
+    def check_run_options(self) -> None:
+        """Raise one ValueError naming the first shared option with an unusable value."""
+        check_positive_ints(self, ("steps", "batch_rays", "eval_every", "checkpoint_every",
+                                   "keep_checkpoints"))
+        check_positive_numbers(self, ("lr", "lr_final"))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: must be an integer >= 0, got {self.seed!r}; use 0 or more")
+        if self.field is not None and not isinstance(self.field, dict):
+            raise ValueError(f"field: must be a JSON object (dict) of the field's config, got "
+                             f"{type(self.field).__name__}; pass an object such as "
+                             "'{\"encoding\": {\"n_levels\": 8}}'")
+        if not isinstance(self.allow_outside_paths, bool):
+            raise ValueError(f"allow_outside_paths: must be true or false, got "
+                             f"{self.allow_outside_paths!r}; use one of those")
+        check_device(self.device)

@@ -20,7 +20,9 @@ from nerf_edu.train.config import MODELS, TrainConfig
 from nerf_edu.train.models import REGISTRY, ModelSpec, model_spec
 from nerf_edu.train.rendering import RayRender, ray_bounds, render_image, render_rays
 from nerf_edu.train.trainer import (
+    Step,
     TrainError,
+    Training,
     TrainResult,
     build_fields,
     evaluate,
@@ -39,9 +41,11 @@ __all__ = [
     "CheckpointError",
     "ModelSpec",
     "RayRender",
+    "Step",
     "TrainConfig",
     "TrainError",
     "TrainResult",
+    "Training",
     "build_fields",
     "evaluate",
     "evaluate_run",

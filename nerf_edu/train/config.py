@@ -17,8 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from nerf_edu.run.config import (
-    JsonConfig,
-    check_device,
+    RunConfig,
     check_positive_ints,
     check_positive_numbers,
     check_scene_size,
@@ -59,18 +58,18 @@ def merge_field_config(base: dict, override: dict | None) -> dict:
 
 
 @dataclass
-class TrainConfig(JsonConfig):
+class TrainConfig(RunConfig):
     """Everything that defines a training run (defaults: a CPU-sized NeRF on the built-in
-    ``shapes`` scene at 64 px; about 0.1 s per step on one loaded CPU core)."""
+    ``shapes`` scene at 64 px; about 0.1 s per step on one loaded CPU core). The options every
+    run has (data, model, field, steps, batch_rays, lr, seed, device, eval_every, checkpoints)
+    come from :class:`~nerf_edu.run.config.RunConfig`; ``data`` is a transforms.json folder, or
+    None for the built-in ``scene``."""
 
-    # data: a transforms.json folder, or a built-in scene when `data` is None
-    data: str | None = None
     scene: str = "shapes"
     scene_size: int = 64
     downscale: float = 1.0
     background: str = "white"
     strict: bool = False
-    allow_outside_paths: bool = False
     # model: nerf | ngp | voxel. nerf: NeRFField sized by width..sh_degree, `field` overriding
     # them; ngp / voxel: `field` is the NGPField / VoxelField config dict, completed from
     # GRID_FIELDS and DEFAULT_NGP_CONFIG on construction (so config.json rebuilds the model)
@@ -79,7 +78,6 @@ class TrainConfig(JsonConfig):
     depth: int = 4
     n_frequencies: int = 6
     sh_degree: int = 3
-    field: dict | None = None
     # rendering: coarse samples per ray, fine samples (0 = coarse only)
     n_coarse: int = 16
     n_fine: int = 32
@@ -108,21 +106,15 @@ class TrainConfig(JsonConfig):
     # many seconds (training and periodic evaluations), evaluate and save; the learning-rate
     # schedule then follows the elapsed fraction of the time
     steps: int = 500
-    batch_rays: int = 256
     batch_samples: int | None = None
     max_seconds: float | None = None
     lr: float = 5e-3
     lr_final: float = 5e-4
-    seed: int = 0
-    device: str = "auto"
     # evaluation, checkpoints, renders
-    eval_every: int = 100
     eval_views: int = 2
     # periodic evaluations render each held-out view at a pixel stride that keeps at most
     # eval_pixels pixels (the final one, `nerf-edu eval` and `render` use every pixel)
     eval_pixels: int = 16384
-    checkpoint_every: int = 100
-    keep_checkpoints: int = 2
     chunk_rays: int = 4096
 
     def __post_init__(self) -> None:
@@ -136,10 +128,9 @@ class TrainConfig(JsonConfig):
 
     def validate(self) -> None:
         """Raise one ValueError naming the option and the fix for an unusable value."""
-        check_positive_ints(self, ("width", "depth", "n_coarse", "steps", "batch_rays",
-                                   "eval_every", "eval_views", "checkpoint_every",
-                                   "keep_checkpoints", "chunk_rays", "grid_resolution",
-                                   "grid_every", "eval_pixels"))
+        self.check_run_options()
+        check_positive_ints(self, ("width", "depth", "n_coarse", "eval_views", "chunk_rays",
+                                   "grid_resolution", "grid_every", "eval_pixels"))
         if self.batch_samples is not None and (
             isinstance(self.batch_samples, bool) or not isinstance(self.batch_samples, int)
             or self.batch_samples < 0
@@ -159,12 +150,12 @@ class TrainConfig(JsonConfig):
             raise ValueError(f"max_seconds: must be a positive number of seconds (or null for "
                              f"no limit), got {self.max_seconds!r}; use e.g. 600")
         check_scene_size("scene_size", self.scene_size)
-        for name in ("n_fine", "n_frequencies", "seed", "sh_degree"):
+        for name in ("n_fine", "n_frequencies", "sh_degree"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name}: must be an integer >= 0, got {value!r}; use 0 or "
                                  "more")
-        check_positive_numbers(self, ("lr", "lr_final", "near_min"))
+        check_positive_numbers(self, ("near_min",))
         if self.step_size is not None and (
             isinstance(self.step_size, bool) or not isinstance(self.step_size, (int, float))
             or not (math.isfinite(self.step_size) and self.step_size > 0)
@@ -182,10 +173,6 @@ class TrainConfig(JsonConfig):
         if not isinstance(self.occupancy, bool):
             raise ValueError(f"occupancy: must be true or false, got {self.occupancy!r}; use "
                              "one of those")
-        if self.field is not None and not isinstance(self.field, dict):
-            raise ValueError(f"field: must be a JSON object (dict) of the field's config, got "
-                             f"{type(self.field).__name__}; pass an object such as "
-                             "'{\"encoding\": {\"n_levels\": 8}}'")
         if self.model in GRID_FIELDS and not isinstance(self.field.get("encoding"), dict):
             raise ValueError(f"field: the {self.model} field needs an 'encoding' object; write "
                              f"one, e.g. {GRID_FIELDS[self.model]['encoding']}")
@@ -210,7 +197,6 @@ class TrainConfig(JsonConfig):
                 f"model: '{self.model}' is not available in this trainer; use one of "
                 f"{', '.join(MODELS)}"
             )
-        check_device(self.device)
         if self.n_fine and self.n_coarse < 3:
             raise ValueError("n_coarse: hierarchical sampling needs n_coarse >= 3; raise it, or "
                              "set n_fine to 0")

@@ -1,8 +1,10 @@
 """The trainer: fit a radiance field to the images of a dataset, evaluate held-out views, keep a
 run folder.
 
-The loop in :func:`train` reads top to bottom — sample rays → query field → composite → loss →
-step → log — and everything around it (data, models, checkpoints, evaluation) is a small function
+A run is a :class:`Training`: one step of it (:meth:`Training.batch_step`) reads top to
+bottom — sample rays → query field → composite → loss → step — and :meth:`Training.steps`
+yields after each one, so :func:`train` and the benchmarks drive the same steps. Everything
+around it (data, models, checkpoints, evaluation) is a small function
 of its own. What differs between ``--model nerf``, ``ngp`` and ``voxel`` (the fields, the
 optimiser, the occupancy-grid update, how a batch of rays is rendered) is the model's
 :class:`~nerf_edu.train.models.ModelSpec`, looked up once in
@@ -27,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +40,7 @@ from nerf_edu.instrument import Report, Stopwatch, progress, record
 from nerf_edu.run.checkpoint import save_checkpoint
 from nerf_edu.run.device import resolve_device
 from nerf_edu.run.metrics import psnr, ssim
+from nerf_edu.run.result import RunError, RunResult
 from nerf_edu.run.runs import (
     StepGuard,
     lock_run_dir,
@@ -54,8 +58,10 @@ from nerf_edu.train.models import check_model, model_spec, skipped_fraction
 from nerf_edu.train.rendering import ray_bounds
 
 __all__ = [
+    "Step",
     "TrainError",
     "TrainResult",
+    "Training",
     "build_fields",
     "evaluate",
     "evaluate_run",
@@ -76,28 +82,19 @@ RESUMABLE = {"steps", "device", "eval_every", "checkpoint_every", "keep_checkpoi
 BUDGET_RAYS = (16, 2**16)
 
 
-class TrainError(ValueError):
+class TrainError(RunError):
     """A run cannot start or continue as asked; the message says what to change."""
 
 
 @dataclass
-class TrainResult:
-    """What :func:`train` returns: the config, the evaluation history (instrument records with
-    step, seconds, psnr, ssim, samples_per_second), the trained fields and the run folder."""
+class TrainResult(RunResult):
+    """What :func:`train` returns: a :class:`~nerf_edu.run.result.RunResult` (config,
+    evaluation history — records with step, seconds, cpu_seconds, psnr, ssim,
+    samples_per_second —, run folder, training seconds) plus the trained ``fields`` and the
+    ``dataset``."""
 
-    config: TrainConfig
-    history: list[dict]
-    fields: dict
-    run_dir: Path | None
+    fields: dict = field(default_factory=dict)
     dataset: object = field(repr=False, default=None)
-    train_seconds: float = 0.0
-
-    @property
-    def final(self) -> dict:
-        return self.history[-1] if self.history else {}
-
-    def report(self) -> Report:
-        return Report("train", list(self.history))
 
 
 # --------------------------------------------------------------------------------------------
@@ -221,8 +218,212 @@ def _read_history(run_dir: Path) -> list[dict]:
 
 
 # --------------------------------------------------------------------------------------------
-# The loop
+# The loop, a step at a time
 # --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of a :class:`Training`, as :meth:`Training.steps` yields it."""
+
+    step: int  #: its number, 1 … config.steps
+    loss: float  #: its loss (not finite: the step was skipped, nothing updated)
+    rays: int  #: rays in its batch
+    samples: int  #: field evaluations of its batch (density-only ones included)
+    seconds: float  #: wall seconds of the step (evaluation and checkpoint not included)
+    evaluation: dict | None  #: the metrics record this step wrote, if it evaluated
+    last: bool  #: the planned steps are done, or the time budget is spent
+
+
+class Training:
+    """One run of :func:`train`, a step at a time.
+
+    Making one checks the model, prepares the run folder (``resume``: reads its newest
+    checkpoint), loads the data and builds the model; nothing is written yet.
+    :meth:`steps` then trains, yielding a :class:`Step` after each step; :meth:`result` is the
+    run so far. :func:`train` runs every step; the benchmarks (Chapter 6's Fig. 2, Chapter 5's
+    grids against an MLP, ``bench skip``) drive several runs one step each in turn, so their
+    figures come from this code with the CLI's settings.
+
+    >>> run = Training(TrainConfig(scene_size=16, steps=3, eval_every=3, batch_rays=16,
+    ...                            n_coarse=4, n_fine=0, width=8, depth=1, eval_views=1))
+    >>> [(s.step, s.evaluation is not None) for s in run.steps()]
+    [(1, False), (2, False), (3, True)]
+    >>> run.result().final["step"], run.finished
+    (3, True)
+    """
+
+    def __init__(self, config: TrainConfig, *, out: str | Path | None = None,
+                 resume: bool = False, dataset=None, log=None,
+                 until: int | None = None) -> None:
+        self.config, self.log, self.until, self.resume = config, log, until, resume
+        self.run_dir = None if out is None else Path(out)
+        try:  # a field config the field rejects: before anything is loaded or written
+            check_model(config)
+        except ValueError as err:
+            raise TrainError(str(err)) from None
+        ckpt = prepare_run_dir(config, self.run_dir, resume, resumable=RESUMABLE,
+                               error=TrainError)
+        self.device = device = resolve_device(config.device)
+        # a damaged or foreign checkpoint stops here, before anything is loaded or written
+        state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
+                                                          device=device)
+        self.data = data = dataset if dataset is not None else load_dataset(config)
+        self.spec = model_spec(config.model)
+        torch.manual_seed(config.seed)
+        self.fields = {k: (f.to(device) if f is not None else None)
+                       for k, f in build_fields(config, data.aabb, data.aabb_scale).items()}
+        self.optimizer = self.spec.optimizer(config, self.fields)
+        self.generator = torch.Generator(device=device).manual_seed(config.seed)
+        # step done; seconds of the steps (wall, CPU); what max_seconds counts: training steps
+        # and periodic evaluations
+        self.step_count, self.train_seconds, self.cpu_seconds, self.elapsed = 0, 0.0, 0.0, 0.0
+        self.history: list[dict] = []
+        # a budget of field evaluations per step sizes the batch (0: a fixed batch_rays)
+        self.budget = config.samples_budget(data.aabb_scale)
+        batch_rays = config.batch_rays
+        if state is not None:
+            restore(state, ckpt, self.fields, self.optimizer, self.generator)
+            self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
+            self.elapsed = float(state.get("elapsed_seconds", self.train_seconds))
+            self.cpu_seconds = float(state.get("cpu_seconds", 0.0))
+            if self.budget:
+                batch_rays = int(state.get("batch_rays", batch_rays))
+            self.history = [r for r in _read_history(self.run_dir)
+                            if r.get("step", 0) <= self.step_count]
+        self.aabb, self.background = data.aabb.to(device), data.background.to(device)
+        self.origins, self.directions, self.colors = (x.to(device)
+                                                      for x in data.train.all_rays())
+        self.near, self.far = ray_bounds(self.origins, self.directions, self.aabb,
+                                         config.near_min)
+        self.alphas = _random_background_alphas(config, data, device)
+        self.checkpoints = None if self.run_dir is None else self.run_dir / "checkpoints"
+        self.guard = StepGuard(batch_rays, checkpoints=self.checkpoints, error=TrainError,
+                               log=log, lr=config.lr)
+        self._since = dict.fromkeys(_SINCE, 0)  # what the next evaluation record averages
+
+    def batch_step(self, n_rays: int) -> tuple:
+        """The algorithm of one step on ``n_rays`` rays: ``(BatchRender, loss, skipped)``."""
+        g = self.generator
+        # sample rays (and, on random backgrounds, a colour per ray)
+        idx = torch.randint(self.origins.shape[0], (n_rays,), generator=g, device=self.device)
+        target, bg = _targets(self.colors, idx, self.background, self.alphas, g)
+        # query field + composite (nerf: coarse, then fine from the coarse weights;
+        # ngp / voxel: march occupied cells, terminate early, composite packed samples)
+        batch = self.spec.render_batch(self.config, self.fields, self.origins[idx],
+                                       self.directions[idx], self.near[idx], self.far[idx],
+                                       background=bg, generator=g)
+        # loss: photometric error of every render (NeRF eq. 6: coarse + fine)
+        loss = torch.mean((batch.predictions[0] - target) ** 2)
+        for rgb in batch.predictions[1:]:
+            loss = loss + torch.mean((rgb - target) ** 2)
+        # step, unless the loss or a gradient is not finite
+        return batch, loss.item(), take_step(loss, self.optimizer)
+
+    @property
+    def finished(self) -> bool:
+        """The planned steps are done, or the time budget (``max_seconds``) is spent."""
+        c = self.config
+        return self.step_count >= c.steps or (c.max_seconds is not None
+                                              and self.elapsed >= c.max_seconds)
+
+    def step(self) -> Step:
+        """Take the next step — learning rate, the model's bookkeeping, one batch — then, when
+        due, evaluate and save a checkpoint."""
+        config, step = self.config, self.step_count + 1
+        with Stopwatch() as sw:
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate(config, step, self.elapsed)
+            # the model's own bookkeeping (grid models: refresh the occupancy grid)
+            self.spec.before_step(config, self.fields, step, self.generator)
+            # one step; out of memory: the guard halves the batch and tries again
+            batch, loss, skipped = self.guard.run(step, self.batch_step)
+        self.guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
+        rays = self.guard.batch_rays
+        if self.budget:  # the next batch: as many rays as the budget buys at this step's rate
+            self.guard.batch_rays = min(self.guard.cap,
+                                        next_batch_rays(self.budget, batch.samples, rays))
+        self.step_count = step
+        self.train_seconds += sw.seconds
+        self.cpu_seconds += sw.cpu_seconds
+        self.elapsed += sw.seconds
+        for key, value in zip(_SINCE, (batch.samples, sw.seconds, batch.samples_evaluated,
+                                       batch.samples_dense, rays), strict=True):
+            self._since[key] += value
+        last = self.finished
+        evaluation = None
+        if step % config.eval_every == 0 or last:
+            evaluation = self._evaluate(last, loss, batch.samples)
+        if self.run_dir is not None and (step % config.checkpoint_every == 0 or last):
+            save_checkpoint(self.checkpoints, step,
+                            snapshot(self.fields, self.optimizer, self.generator,
+                                     self.train_seconds, config, elapsed_seconds=self.elapsed,
+                                     cpu_seconds=self.cpu_seconds,
+                                     batch_rays=self.guard.batch_rays),
+                            keep=config.keep_checkpoints)
+            _write_metrics(self.run_dir, self.history)
+        return Step(step, loss, rays, batch.samples, sw.seconds, evaluation, last)
+
+    def _evaluate(self, last: bool, loss: float, samples: int) -> dict:
+        """Held-out views (periodic evaluations at a pixel stride, the last at full size): one
+        metrics record, one log line, a render."""
+        config, since = self.config, self._since
+        ev = evaluate(self.fields, self.data.val, self.aabb, config, views=config.eval_views,
+                      background=self.background, device=self.device,
+                      max_pixels=None if last else config.eval_pixels)
+        self.elapsed += ev["seconds"]
+        rec = record(config.method, seconds=self.train_seconds, cpu_seconds=self.cpu_seconds,
+                     psnr=ev["psnr"], ssim=ev["ssim"], step=self.step_count,
+                     loss=loss if math.isfinite(loss) else None, split="val",
+                     views=ev["views"], samples=samples,
+                     samples_per_ray=since["samples"] / max(since["rays"], 1),
+                     samples_per_second=since["samples"] / max(since["seconds"], 1e-12),
+                     eval_seconds=ev["seconds"], eval_stride=ev["stride"],
+                     elapsed_seconds=self.elapsed, batch_rays=self.guard.batch_rays,
+                     skipped_steps=self.guard.skipped_steps,
+                     skipped_fraction=skipped_fraction(since["evaluated"], since["dense"]),
+                     **self.spec.log_stats(config, self.fields))
+        self.history.append(rec)
+        self._since = dict.fromkeys(_SINCE, 0)
+        if self.log is not None:
+            self.log(f"step {self.step_count:6d}  {self.train_seconds:7.1f} s  val PSNR "
+                     f"{ev['psnr']:6.2f} dB  SSIM {ev['ssim']:.3f}  "
+                     f"{rec['samples_per_second']:.3g} samples/s")
+        if self.run_dir is not None:
+            s = ev["stride"]
+            write_png(self.run_dir / "renders" / f"step_{self.step_count:07d}.png",
+                      torch.cat([ev["images"][0], self.data.val.images[0][::s, ::s]], dim=1))
+        return rec
+
+    def steps(self, show_progress: bool = False) -> Iterator[Step]:
+        """Train until :attr:`finished` (or step ``until``), yielding each :class:`Step`.
+        The run folder is locked while it runs; a new run's folder is written at the first
+        step, once data and model are built (no empty runs)."""
+        config = self.config
+        with lock_run_dir(self.run_dir, TrainError, new_run=not self.resume):
+            if self.run_dir is not None and not self.resume:
+                self.checkpoints.mkdir(parents=True, exist_ok=True)
+                config.to_json(self.run_dir / "config.json")
+                self.resume = True  # a second call of steps() continues this run
+            with progress(total=config.steps, initial=self.step_count, desc=config.method,
+                          disable=not show_progress) as bar:
+                while not self.finished and (self.until is None
+                                             or self.step_count < self.until):
+                    step = self.step()
+                    bar.update(1)
+                    if step.evaluation is not None:
+                        bar.set_postfix(psnr=f"{step.evaluation['psnr']:.2f}")
+                    yield step
+            _write_metrics(self.run_dir, self.history)
+
+    def result(self) -> TrainResult:
+        """The run so far."""
+        return TrainResult(self.config, self.history, self.run_dir, self.train_seconds,
+                           fields=self.fields, dataset=self.data)
+
+
+#: What an evaluation record averages over the steps since the previous one.
+_SINCE = ("samples", "seconds", "evaluated", "dense", "rays")
 
 
 def train(
@@ -235,7 +436,7 @@ def train(
     log=None,
     until: int | None = None,
 ) -> TrainResult:
-    """Train ``config`` and return a :class:`TrainResult`.
+    """Train ``config`` (every step of a :class:`Training`) and return a :class:`TrainResult`.
 
     out: run folder (config.json, metrics.json, checkpoints/, renders/); None keeps nothing
     on disk. resume: continue from the newest checkpoint in ``out`` (bit-identical on CPU).
@@ -244,131 +445,10 @@ def train(
     until: stop after this step as if interrupted (the schedule still follows config.steps);
     a later call with ``resume=True`` continues.
     """
-    run_dir = None if out is None else Path(out)
-    try:  # a field config the field rejects: before anything is loaded or written
-        check_model(config)
-    except ValueError as err:
-        raise TrainError(str(err)) from None
-    ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=TrainError)
-    device = resolve_device(config.device)
-    # a damaged or foreign checkpoint stops here, before anything is loaded or written
-    state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
-                                                      device=device)
-    data = dataset if dataset is not None else load_dataset(config)
-    spec = model_spec(config.model)
-    torch.manual_seed(config.seed)
-    fields = {k: (f.to(device) if f is not None else None)
-              for k, f in build_fields(config, data.aabb, data.aabb_scale).items()}
-    optimizer = spec.optimizer(config, fields)
-    generator = torch.Generator(device=device).manual_seed(config.seed)
-    start, train_seconds, history = 0, 0.0, []
-    # what max_seconds counts: training steps and periodic evaluations
-    elapsed = 0.0
-    # a budget of field evaluations per step sizes the batch (0: a fixed batch_rays)
-    budget = config.samples_budget(data.aabb_scale)
-    batch_rays = config.batch_rays
-    if state is not None:
-        restore(state, ckpt, fields, optimizer, generator)
-        start, train_seconds = int(state["step"]), float(state["train_seconds"])
-        elapsed = float(state.get("elapsed_seconds", train_seconds))
-        if budget:
-            batch_rays = int(state.get("batch_rays", batch_rays))
-        history = [r for r in _read_history(run_dir) if r.get("step", 0) <= start]
-    aabb, background = data.aabb.to(device), data.background.to(device)
-    origins, directions, colors = (x.to(device) for x in data.train.all_rays())
-    near, far = ray_bounds(origins, directions, aabb, config.near_min)
-    alphas = _random_background_alphas(config, data, device)
-
-    def one_step(n_rays: int):
-        # sample rays
-        idx = torch.randint(origins.shape[0], (n_rays,), generator=generator, device=device)
-        target, bg = _targets(colors, idx, background, alphas, generator)
-        # query field + composite (nerf: coarse, then fine from the coarse weights;
-        # ngp / voxel: march occupied cells, terminate early, composite packed samples)
-        batch = spec.render_batch(config, fields, origins[idx], directions[idx], near[idx],
-                                  far[idx], background=bg, generator=generator)
-        # loss: photometric error of every render (NeRF eq. 6: coarse + fine)
-        loss = torch.mean((batch.predictions[0] - target) ** 2)
-        for rgb in batch.predictions[1:]:
-            loss = loss + torch.mean((rgb - target) ** 2)
-        # step, unless the loss or a gradient is not finite
-        return batch, loss.item(), take_step(loss, optimizer)
-
-    checkpoints = None if run_dir is None else run_dir / "checkpoints"
-    guard = StepGuard(batch_rays, checkpoints=checkpoints, error=TrainError, log=log,
-                      lr=config.lr)
-    with lock_run_dir(run_dir, TrainError, new_run=not resume):
-        if run_dir is not None and not resume:  # only once data and model built: no empty runs
-            checkpoints.mkdir(parents=True, exist_ok=True)
-            config.to_json(run_dir / "config.json")
-        samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
-        bar = progress(range(start + 1, config.steps + 1), desc=config.method,
-                       disable=not show_progress, initial=start, total=config.steps)
-        for step in bar:
-            if until is not None and step > until or (config.max_seconds is not None
-                                                      and elapsed >= config.max_seconds):
-                break
-            with Stopwatch() as sw:
-                for group in optimizer.param_groups:
-                    group["lr"] = learning_rate(config, step, elapsed)
-                # the model's own bookkeeping (grid models: refresh the occupancy grid)
-                spec.before_step(config, fields, step, generator)
-                # one step; out of memory: the guard halves the batch and tries again
-                batch, loss_value, skipped = guard.run(step, one_step)
-            guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
-            if budget:  # the next batch: as many rays as the budget buys at this step's rate
-                guard.batch_rays = min(guard.cap, next_batch_rays(budget, batch.samples,
-                                                                  guard.batch_rays))
-            train_seconds += sw.seconds
-            elapsed += sw.seconds
-            seconds_since += sw.seconds
-            samples_since += batch.samples
-            evaluated_since += batch.samples_evaluated
-            dense_since += batch.samples_dense
-            # the last step: the planned count, or the time budget spent
-            last = step == config.steps or (config.max_seconds is not None
-                                            and elapsed >= config.max_seconds)
-
-            # log: evaluate held-out views (periodic ones at a pixel stride, the last at full
-            # size), write metrics, renders and a checkpoint
-            if step % config.eval_every == 0 or last:
-                ev = evaluate(fields, data.val, aabb, config, views=config.eval_views,
-                              background=background, device=device,
-                              max_pixels=None if last else config.eval_pixels)
-                elapsed += ev["seconds"]
-                rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"],
-                             ssim=ev["ssim"], step=step,
-                             loss=loss_value if math.isfinite(loss_value) else None,
-                             split="val", views=ev["views"], samples=batch.samples,
-                             samples_per_second=samples_since / max(seconds_since, 1e-12),
-                             eval_seconds=ev["seconds"], eval_stride=ev["stride"],
-                             elapsed_seconds=elapsed, batch_rays=guard.batch_rays,
-                             skipped_steps=guard.skipped_steps,
-                             skipped_fraction=skipped_fraction(evaluated_since, dense_since),
-                             **spec.log_stats(config, fields))
-                history.append(rec)
-                samples_since, seconds_since, evaluated_since, dense_since = 0, 0.0, 0, 0
-                bar.set_postfix(psnr=f"{ev['psnr']:.2f}")
-                if log is not None:
-                    log(f"step {step:6d}  {train_seconds:7.1f} s  val PSNR {ev['psnr']:6.2f} dB"
-                        f"  SSIM {ev['ssim']:.3f}  {rec['samples_per_second']:.3g} samples/s")
-                if run_dir is not None:
-                    write_png(run_dir / "renders" / f"step_{step:07d}.png",
-                              torch.cat([ev["images"][0],
-                                         data.val.images[0][::ev["stride"], ::ev["stride"]]],
-                                        dim=1))
-            if run_dir is not None and (step % config.checkpoint_every == 0 or last):
-                save_checkpoint(checkpoints, step, snapshot(fields, optimizer, generator,
-                                                            train_seconds, config,
-                                                            elapsed_seconds=elapsed,
-                                                            batch_rays=guard.batch_rays),
-                                keep=config.keep_checkpoints)
-                _write_metrics(run_dir, history)
-            if last:
-                break
-        bar.close()
-        _write_metrics(run_dir, history)
-    return TrainResult(config, history, fields, run_dir, data, train_seconds)
+    run = Training(config, out=out, resume=resume, dataset=dataset, log=log, until=until)
+    for _ in run.steps(show_progress):
+        pass
+    return run.result()
 
 
 # --------------------------------------------------------------------------------------------
