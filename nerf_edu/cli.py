@@ -85,12 +85,15 @@ _TRAIN_OPTIONS = {
 
 
 def _user_errors():
-    """The error types whose message is meant for the user (one line, exit 2)."""
+    """The error types whose message is meant for the user (one line, exit 2): bad input,
+    damaged checkpoints, a run that cannot start or continue (either trainer's
+    :class:`~nerf_edu.run.result.RunError`), an unusable device."""
     from nerf_edu.data import DatasetError
+    from nerf_edu.run.checkpoint import CheckpointError
     from nerf_edu.run.device import DeviceError
-    from nerf_edu.train import CheckpointError, TrainError
+    from nerf_edu.run.result import RunError
 
-    return (DatasetError, CheckpointError, TrainError, DeviceError)
+    return (DatasetError, CheckpointError, RunError, DeviceError)
 
 
 def _one_line_warnings() -> None:
@@ -141,7 +144,6 @@ def _wants_avatar(args: argparse.Namespace) -> bool:
 
 
 def _cmd_train_avatar(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.config import AvatarError
     from nerf_edu.avatar.runs import main_job
 
     avatar_options = _options_of("avatar")
@@ -159,7 +161,7 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
         options["allow_outside_paths"] = True
     try:
         main_job(options, out=args.out, resume=args.resume)
-    except (*_user_errors(), AvatarError) as err:
+    except _user_errors() as err:
         raise UserError(str(err)) from None
     except ValueError as err:  # an option with an unusable value (AvatarConfig validation)
         name, _, rest = str(err).partition(":")
@@ -223,7 +225,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.config import AvatarError
     from nerf_edu.avatar.runs import evaluate_avatar_run, is_avatar_run
     from nerf_edu.train import evaluate_run
 
@@ -231,7 +232,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if is_avatar_run(args.run):
         try:
             rec = evaluate_avatar_run(args.run, device=args.device)
-        except (*_user_errors(), AvatarError) as err:
+        except _user_errors() as err:
             raise UserError(str(err)) from None
         print(f"{args.run}: step {rec['step']}, test PSNR {rec['psnr']:.2f} dB, SSIM "
               f"{rec['ssim']:.3f} over {rec['frames']} frames -> {Path(args.run) / 'metrics.json'}")
@@ -246,7 +247,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from nerf_edu.avatar.config import AvatarError
     from nerf_edu.avatar.runs import is_avatar_run, render_avatar_run
     from nerf_edu.train import render_run
 
@@ -255,7 +255,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         try:
             paths = render_avatar_run(args.run, reenact=args.reenact, out=args.out,
                                       device=args.device)
-        except (*_user_errors(), AvatarError) as err:
+        except _user_errors() as err:
             raise UserError(str(err)) from None
         print(f"wrote {len(paths) - 1} images and {paths[-1].name} to {paths[-1].parent}")
         return 0

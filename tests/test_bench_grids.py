@@ -21,7 +21,7 @@ def data():
 
 def _config(model, field, steps=6, eval_every=3):
     return fit_config(model, field, steps=steps, fast=True, scene="sphere", scene_size=12,
-                      batch_rays=64, eval_every=eval_every)
+                      batch_rays=64, batch_samples=0, eval_every=eval_every)
 
 
 def test_a_fit_is_the_trainer(data):
@@ -33,8 +33,8 @@ def test_a_fit_is_the_trainer(data):
     assert [r["steps"] for r in alone] == [3, 6]
     # the settings are the CLI's: only what fit_config sets differs from TrainConfig()
     assert set(alone[-1]["options"]) == {"model", "field", "steps", "scene", "scene_size",
-                                         "batch_rays", "eval_every", "eval_views",
-                                         "checkpoint_every"}
+                                         "batch_rays", "batch_samples", "eval_every",
+                                         "eval_views", "checkpoint_every"}
     assert cfg.grid_every == TrainConfig().grid_every and cfg.step_size is None
     assert cfg.lr_final < cfg.lr  # the learning rate decays, as in `nerf-edu train`
 

@@ -75,3 +75,18 @@ def test_imports_follow_the_architecture():
                 continue
             private = [n for n in names if n.startswith("_")]
             assert not private, f"{path.relative_to(ROOT)} imports {private} from {module}"
+
+
+def test_benchmarks_train_through_the_trainer():
+    """No third loop: the figures of trained fields (Fig. 2, Chapter 5, log2 T, bench skip)
+    drive the trainer's runs; their modules hold no optimiser and take no optimiser step."""
+    import ast
+
+    for name in ("grids.py", "skip.py"):
+        tree = ast.parse((ROOT / "bench" / name).read_text())
+        optimisers = [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)
+                      and n.attr in ("optim", "zero_grad")]
+        steps = [n for n in ast.walk(tree) if isinstance(n, ast.Call)
+                 and isinstance(n.func, ast.Attribute) and n.func.attr == "step"]
+        assert not optimisers and not steps, (name, optimisers, len(steps))
+    assert "Training" in (ROOT / "bench" / "grids.py").read_text()

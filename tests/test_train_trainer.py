@@ -13,6 +13,7 @@ from nerf_edu.train import (
     CheckpointError,
     TrainConfig,
     TrainError,
+    Training,
     evaluate_run,
     latest_checkpoint,
     load_checkpoint,
@@ -42,6 +43,28 @@ def test_psnr_rises_well_above_first_evaluation(scene):
     for r in result.history:
         assert r["seconds"] > 0 and r["samples_per_second"] > 0 and 0 < r["ssim"] <= 1
         assert r["method"] == "nerf coarse 8 + fine 16"
+
+
+def test_a_run_step_by_step_is_train(scene, tmp_path):
+    """Training.steps() yields each step; train() is running them all; a run left after a few
+    steps (its generator closed) releases the folder and resumes where it stood."""
+    cfg = TrainConfig(steps=8, eval_every=4, checkpoint_every=4, **TINY)
+    straight = train(cfg, dataset=scene, show_progress=False)
+    run = Training(cfg, out=tmp_path / "run", dataset=scene)
+    assert not (tmp_path / "run").exists()  # nothing written before the first step
+    steps = run.steps()
+    taken = [next(steps) for _ in range(5)]
+    steps.close()  # the caller stops early: the lock is released, the checkpoint at 4 kept
+    assert [s.step for s in taken] == [1, 2, 3, 4, 5] and not any(s.last for s in taken)
+    assert [s.evaluation is not None for s in taken] == [False, False, False, True, False]
+    assert all(s.rays == 128 and s.samples > 0 and s.seconds > 0 for s in taken)
+    assert taken[3].evaluation["psnr"] == straight.history[0]["psnr"]
+    again = Training(cfg, out=tmp_path / "run", resume=True, dataset=scene)
+    assert again.step_count == 4
+    rest = list(again.steps())
+    assert [s.step for s in rest] == [5, 6, 7, 8] and rest[-1].last and again.finished
+    assert [r["psnr"] for r in again.result().history] == [r["psnr"]
+                                                          for r in straight.history]
 
 
 def test_resume_is_bit_identical(scene, tmp_path):

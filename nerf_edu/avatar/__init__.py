@@ -43,7 +43,13 @@ from nerf_edu.avatar.nearest import (
 from nerf_edu.avatar.runs import evaluate_avatar_run, main_job, render_avatar_run
 from nerf_edu.avatar.scene import ensure_head_scene, frame_camera, make_head_scene, write_sequence
 from nerf_edu.avatar.sequence import MotionSequence, random_sequence, smooth_signal
-from nerf_edu.avatar.train import AvatarData, AvatarResult, evaluate_avatar, train_avatar
+from nerf_edu.avatar.train import (
+    AvatarData,
+    AvatarResult,
+    AvatarTraining,
+    evaluate_avatar,
+    train_avatar,
+)
 
 __all__ = [
     "AVATAR_MODELS",
@@ -52,6 +58,7 @@ __all__ = [
     "AvatarError",
     "AvatarField",
     "AvatarResult",
+    "AvatarTraining",
     "BandGrid",
     "CanonicalSamples",
     "EXPRESSION_NAMES",

@@ -48,17 +48,15 @@ from nerf_edu.avatar.frames import FrameStore
 from nerf_edu.avatar.insta import InstaFrames, open_insta
 from nerf_edu.data.errors import DatasetError
 from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.run.checkpoint import save_checkpoint
 from nerf_edu.run.device import resolve_device
+from nerf_edu.run.loop import Step, StepRun
 from nerf_edu.run.metrics import psnr, ssim
 from nerf_edu.run.result import RunResult
 from nerf_edu.run.runs import (
     StepGuard,
-    lock_run_dir,
     prepare_run_dir,
     read_checkpoint,
     restore,
-    snapshot,
     take_step,
     undo_new_run,
     write_png,
@@ -68,6 +66,7 @@ from nerf_edu.run.schedule import learning_rate
 __all__ = [
     "AvatarData",
     "AvatarResult",
+    "AvatarTraining",
     "FrameRenders",
     "build_field",
     "evaluate_avatar",
@@ -309,133 +308,164 @@ def draw_batch(config: AvatarConfig, store: FrameStore, batch_rays: int,
     return store.batch(frames, pixels, jitter=config.jitter, generator=generator)
 
 
+class AvatarTraining(StepRun):
+    """One run of :func:`train_avatar`, a step at a time (the driver:
+    :class:`~nerf_edu.run.loop.StepRun`).
+
+    Making one prepares the run folder (``resume``: reads its newest checkpoint), opens the
+    splits (``data``: an :class:`AvatarData` to reuse) and builds the field; every training
+    frame is then read in the background. :meth:`~nerf_edu.run.loop.StepRun.steps` trains;
+    :meth:`result` is the run so far; :meth:`close` stops the background reads.
+    """
+
+    error = AvatarError
+    report_name = "avatar-train"
+
+    def __init__(self, config: AvatarConfig, *, out: str | Path | None = None,
+                 resume: bool = False, data: AvatarData | None = None,
+                 show_progress: bool = True, log=None, until: int | None = None) -> None:
+        self.started = time.perf_counter()
+        self.config, self.log, self.until, self.resume = config, log, until, resume
+        self.show_progress = show_progress
+        self.run_dir = None if out is None else Path(out)
+        ckpt = prepare_run_dir(config, self.run_dir, resume, resumable=RESUMABLE,
+                               error=AvatarError)
+        self.device = device = resolve_device(config.device)
+        # a damaged or foreign checkpoint stops here, before any frame is read
+        state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
+                                                          device=device)
+        self.data = (load_avatar_data(config, device) if data is None
+                     else data.matching(config, device))
+        self.train, self.test = self.data.train, self.data.test
+        # read every frame meanwhile: bad files show up early, and a step rarely waits
+        self.train.frames.prefetch(workers=config.workers)
+        torch.manual_seed(config.seed)
+        self.field = build_field(config, self.data).to(device)
+        self.optimizer = torch.optim.Adam(self.field.param_groups(config.lr), lr=config.lr,
+                                          betas=(0.9, 0.99), eps=1e-15,
+                                          fused=device.type in ("cpu", "cuda"))
+        self.generator = torch.Generator(device=device).manual_seed(config.seed)
+        self.step_count, self.train_seconds, self.history = 0, 0.0, []
+        if state is not None:
+            restore(state, ckpt, {"field": self.field}, self.optimizer, self.generator)
+            self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
+            path = self.run_dir / "metrics.json"
+            self.history = [r for r in (Report.from_json(path).records if path.is_file() else [])
+                            if r.get("step", 0) <= self.step_count]
+        self.checkpoints = None if self.run_dir is None else self.run_dir / "checkpoints"
+        self.guard = StepGuard(config.batch_rays, checkpoints=self.checkpoints,
+                               error=AvatarError, log=log, lr=config.lr)
+        self.since = {"samples": 0, "seconds": 0.0}
+        self.first_step: float | None = None
+        self.renders: list[Path] = []
+
+    def opened(self):
+        # bad input met while training (a damaged frame read on first use) removes a new
+        # run's folder again
+        return undo_new_run(self.run_dir, (DatasetError,), enabled=not self.resume)
+
+    def batch_step(self, batch_rays: int) -> tuple[int, float, str | None]:
+        """The algorithm of one step: ``(samples kept, loss, skipped)``."""
+        config, g = self.config, self.generator
+        # rays of a few random frames, their kept samples mapped to the canonical space
+        batch = draw_batch(config, self.train, batch_rays, g, self.step_count + 1)
+        if config.random_background:
+            bg = torch.rand(len(batch.alpha), 3, generator=g, device=self.device)
+        else:
+            bg = torch.ones(len(batch.alpha), 3, device=self.device)
+        a = batch.alpha[:, None]
+        target = batch.colour * a + bg * (1 - a)
+        # query the field at the kept samples + composite
+        out = render_samples(self.field, batch.samples, batch.expression, bg)
+        # loss: Huber photometric + mask
+        loss = F.huber_loss(out.rgb, target, delta=config.huber_delta) + \
+            config.mask_weight * torch.mean((out.opacity - batch.alpha) ** 2)
+        # step, unless the loss or a gradient is not finite
+        return batch.samples.n_kept, loss.item(), take_step(loss, self.optimizer)
+
+    def step(self) -> Step:
+        """Take the next step, then, when due, evaluate and save a checkpoint."""
+        config, step = self.config, self.step_count + 1
+        self.first_step = self.first_step or time.perf_counter() - self.started
+        with Stopwatch() as sw:
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate(config, step)
+            # one step; out of memory: the guard halves the batch and tries again
+            n_samples, loss, skipped = self.guard.run(step, self.batch_step)
+        self.guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
+        self.train.frames.check()  # a frame the background reader found broken
+        self.step_count = step
+        self.train_seconds += sw.seconds
+        self.since["seconds"] += sw.seconds
+        self.since["samples"] += n_samples
+        last = self.finished
+        if last:
+            self.train.frames.wait()  # every training frame read and checked
+        evaluation = None
+        if step % config.eval_every == 0 or last:
+            evaluation = self._evaluate(last, loss, n_samples)
+        if self.run_dir is not None and (step % config.checkpoint_every == 0 or last):
+            self.save({"field": self.field}, self.optimizer, self.generator, self.train_seconds)
+        return Step(step, loss, self.guard.batch_rays, n_samples, sw.seconds, evaluation, last)
+
+    def _evaluate(self, last: bool, loss: float, n_samples: int) -> dict:
+        """Test PSNR / SSIM: a few frames during training, all of them (and their renders) at
+        the end; one metrics record, one log line, a render of the first frame scored."""
+        config, train, test = self.config, self.train, self.test
+        renders = (FrameRenders(self.run_dir / "renders" / "test", "test", test)
+                   if last and self.run_dir is not None else None)
+        ev = evaluate_avatar(self.field, test, frames=None if last else config.eval_frames,
+                             show_progress=self.show_progress and last, on_frame=renders)
+        if renders is not None:
+            self.renders = renders.close()
+        stats = train.stats
+        rec = record(config.method, seconds=self.train_seconds, psnr=ev["psnr"],
+                     ssim=ev["ssim"], step=self.step_count,
+                     loss=loss if math.isfinite(loss) else None, split="test",
+                     frames=ev["frames"], samples=n_samples,
+                     samples_per_second=self.since["samples"] / max(self.since["seconds"],
+                                                                     1e-12),
+                     eval_seconds=ev["seconds"], batch_rays=self.guard.batch_rays,
+                     skipped_steps=self.guard.skipped_steps,
+                     dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
+                     first_step_seconds=self.first_step,
+                     geometry_seconds=stats["geometry_seconds"], frames_read=train.frames.n_read)
+        self.history.append(rec)
+        self.since.update(samples=0, seconds=0.0)
+        if self.log is not None:
+            self.log(f"step {self.step_count:6d}  {self.train_seconds:7.1f} s  test PSNR "
+                     f"{ev['psnr']:6.2f} dB  SSIM {ev['ssim']:.3f} ({ev['frames']} frames)  "
+                     f"{rec['samples_per_second']:.3g} samples/s")
+        if self.run_dir is not None:
+            write_png(self.run_dir / "renders" / f"step_{self.step_count:07d}.png",
+                      side_by_side(frame_target(test, ev["indices"][0]), ev["images"][0]))
+        return rec
+
+    def close(self) -> None:
+        """Stop reading training frames in the background."""
+        self.train.frames.close()
+
+    def result(self) -> AvatarResult:
+        """The run so far."""
+        return AvatarResult(self.config, self.history, self.run_dir, self.train_seconds,
+                            field=self.field, data=self.data,
+                            first_step_seconds=self.first_step or 0.0, renders=self.renders)
+
+
 def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume: bool = False,
                  data: AvatarData | None = None, show_progress: bool = True, log=None,
                  until: int | None = None) -> AvatarResult:
-    """Train ``config`` (see the module docstring) and return an :class:`AvatarResult`.
+    """Train ``config`` (see the module docstring; every step of an :class:`AvatarTraining`)
+    and return an :class:`AvatarResult`.
 
     out: run folder (None keeps nothing on disk); resume: continue from its newest checkpoint
     (bit-identical on the CPU); data: an :class:`AvatarData` to reuse (``result.data`` of a
     run on the same frames: its frames are already read); log: called with one line per
     evaluation; until: stop after this step as if interrupted.
     """
-    started = time.perf_counter()
-    run_dir = None if out is None else Path(out)
-    ckpt = prepare_run_dir(config, run_dir, resume, resumable=RESUMABLE, error=AvatarError)
-    device = resolve_device(config.device)
-    # a damaged or foreign checkpoint stops here, before any frame is read
-    state = None if ckpt is None else read_checkpoint(ckpt, config, resumable=RESUMABLE,
-                                                      device=device)
-    data = load_avatar_data(config, device) if data is None else data.matching(config, device)
-    train, test = data.train, data.test
-    train.frames.prefetch(workers=config.workers)  # read every frame meanwhile: bad files
-    # show up early, and a step rarely waits for a file
-
-    torch.manual_seed(config.seed)
-    field = build_field(config, data).to(device)
-    optimizer = torch.optim.Adam(field.param_groups(config.lr), lr=config.lr,
-                                 betas=(0.9, 0.99), eps=1e-15,
-                                 fused=device.type in ("cpu", "cuda"))
-    generator = torch.Generator(device=device).manual_seed(config.seed)
-    start, train_seconds, history = 0, 0.0, []
-    if state is not None:
-        restore(state, ckpt, {"field": field}, optimizer, generator)
-        start, train_seconds = int(state["step"]), float(state["train_seconds"])
-        path = run_dir / "metrics.json"
-        history = [r for r in (Report.from_json(path).records if path.is_file() else [])
-                   if r.get("step", 0) <= start]
-
-    def one_step(batch_rays: int, step: int):
-        # rays of a few random frames, their kept samples mapped to the canonical space
-        batch = draw_batch(config, train, batch_rays, generator, step)
-        if config.random_background:
-            bg = torch.rand(len(batch.alpha), 3, generator=generator, device=device)
-        else:
-            bg = torch.ones(len(batch.alpha), 3, device=device)
-        a = batch.alpha[:, None]
-        target = batch.colour * a + bg * (1 - a)
-        # query the field at the kept samples + composite
-        out = render_samples(field, batch.samples, batch.expression, bg)
-        # loss: Huber photometric + mask
-        loss = F.huber_loss(out.rgb, target, delta=config.huber_delta) + \
-            config.mask_weight * torch.mean((out.opacity - batch.alpha) ** 2)
-        # step, unless the loss or a gradient is not finite
-        return batch.samples.n_kept, loss.item(), take_step(loss, optimizer)
-
-    checkpoints = None if run_dir is None else run_dir / "checkpoints"
-    guard = StepGuard(config.batch_rays, checkpoints=checkpoints, error=AvatarError, log=log,
-                      lr=config.lr)
-    since = {"samples": 0, "seconds": 0.0}
-    first_step, render_paths = None, []
-
-    def evaluate(step: int, final: bool, loss_value: float, n_samples: int) -> None:
-        # test PSNR / SSIM: a few frames during training, all of them (and their renders) at
-        # the end; one metrics record, one log line, a render of the first frame scored
-        nonlocal render_paths
-        renders = (FrameRenders(run_dir / "renders" / "test", "test", test)
-                   if final and run_dir is not None else None)
-        ev = evaluate_avatar(field, test, frames=None if final else config.eval_frames,
-                             show_progress=show_progress and final, on_frame=renders)
-        if renders is not None:
-            render_paths = renders.close()
-        stats = train.stats
-        rec = record(config.method, seconds=train_seconds, psnr=ev["psnr"], ssim=ev["ssim"],
-                     step=step, loss=loss_value if math.isfinite(loss_value) else None,
-                     split="test", frames=ev["frames"], samples=n_samples,
-                     samples_per_second=since["samples"] / max(since["seconds"], 1e-12),
-                     eval_seconds=ev["seconds"], batch_rays=guard.batch_rays,
-                     skipped_steps=guard.skipped_steps,
-                     dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
-                     first_step_seconds=first_step, geometry_seconds=stats["geometry_seconds"],
-                     frames_read=train.frames.n_read)
-        history.append(rec)
-        since.update(samples=0, seconds=0.0)
-        if log is not None:
-            log(f"step {step:6d}  {train_seconds:7.1f} s  test PSNR {ev['psnr']:6.2f} dB  SSIM "
-                f"{ev['ssim']:.3f} ({ev['frames']} frames)  {rec['samples_per_second']:.3g} "
-                "samples/s")
-        if run_dir is not None:
-            write_png(run_dir / "renders" / f"step_{step:07d}.png",
-                      side_by_side(frame_target(test, ev["indices"][0]), ev["images"][0]))
-
-    with undo_new_run(run_dir, (DatasetError,), enabled=not resume), \
-            lock_run_dir(run_dir, AvatarError, new_run=not resume):
-        if run_dir is not None and not resume:
-            checkpoints.mkdir(parents=True, exist_ok=True)
-            config.to_json(run_dir / "config.json")
-        bar = progress(range(start + 1, config.steps + 1), desc=config.method,
-                       disable=not show_progress, initial=start, total=config.steps)
-        try:
-            for step in bar:
-                if until is not None and step > until:
-                    break
-                first_step = first_step or time.perf_counter() - started
-                with Stopwatch() as sw:
-                    for group in optimizer.param_groups:
-                        group["lr"] = learning_rate(config, step)
-                    # one step; out of memory: the guard halves the batch and tries again
-                    n_samples, loss_value, skipped = guard.run(
-                        step, lambda rays, step=step: one_step(rays, step))
-                guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
-                train.frames.check()  # a frame the background reader found broken
-                train_seconds += sw.seconds
-                since["seconds"] += sw.seconds
-                since["samples"] += n_samples
-                final = step == config.steps
-                if final:
-                    train.frames.wait()  # every training frame read and checked
-                if step % config.eval_every == 0 or final:
-                    evaluate(step, final, loss_value, n_samples)
-                    bar.set_postfix(psnr=f"{history[-1]['psnr']:.2f}")
-                if run_dir is not None and (step % config.checkpoint_every == 0 or final):
-                    save_checkpoint(checkpoints, step, snapshot({"field": field}, optimizer,
-                                                                generator, train_seconds, config),
-                                    keep=config.keep_checkpoints)
-                    Report("avatar-train", history).to_json(run_dir / "metrics.json")
-        finally:
-            bar.close()
-        if run_dir is not None:
-            Report("avatar-train", history).to_json(run_dir / "metrics.json")
-    train.frames.close()
-    return AvatarResult(config, history, run_dir, train_seconds, field=field, data=data,
-                        first_step_seconds=first_step or 0.0, renders=render_paths)
+    run = AvatarTraining(config, out=out, resume=resume, data=data,
+                         show_progress=show_progress, log=log, until=until)
+    for _ in run.steps(show_progress):
+        pass
+    run.close()
+    return run.result()

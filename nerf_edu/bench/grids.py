@@ -36,6 +36,7 @@ __all__ = [
     "COLUMNS",
     "FAST_STEPS",
     "FIG2_MODELS",
+    "FIT_SAMPLES",
     "GRID_LR",
     "MLP_LR",
     "MLP_FIELD",
@@ -181,6 +182,8 @@ FIG2_MODELS: dict[str, tuple[str, dict, dict]] = {
                                          "per_level_scale": 1.5}}, {"lr": GRID_LR}),
 }
 
+#: Field evaluations per step of the fits (``--batch-samples``, see :func:`fit_config`).
+FIT_SAMPLES = 2**14
 #: Steps of the fits in FAST mode (the full runs: Fig. 2 600, Chapter 5 500, log2 T 400).
 FAST_STEPS = 120
 
@@ -188,16 +191,20 @@ FAST_STEPS = 120
 def fit_config(model: str, field: Mapping[str, Any], *, steps: int, fast: bool = False,
                **options: Any):
     """The :class:`~nerf_edu.train.TrainConfig` of one benchmark fit: ``nerf-edu train
-    --model MODEL --field FIELD --steps STEPS`` on the built-in ``shapes`` scene (32 px in FAST
-    mode, else the default 64), a batch of 128 rays in FAST mode (else the default 256), one
-    validation view scored 8 times over the run, ``options`` on top; every other option is
-    the CLI's default."""
+    --model MODEL --field FIELD --steps STEPS --batch-samples 16384`` on the built-in
+    ``shapes`` scene (32 px in FAST mode, else the default 64), one validation view scored 8
+    times over the run, ``options`` on top; every other option is the CLI's default.
+
+    The budget of 2^14 field evaluations per step is instant-ngp's way of sizing a batch (the
+    trainer's default on real captures): ~115 rays per step while the occupancy grid has not
+    pruned yet (every ray takes ~142 samples), ~1300 once it has (~12 per ray). A fixed 256
+    rays learned less in the same steps (600 steps at 64 px: hash 20.2 against 23.1 dB,
+    frequency 22.6 against 24.6 dB)."""
     from nerf_edu.train import TrainConfig
 
     settings = dict(model=model, field=copy.deepcopy(dict(field)), steps=steps,
-                    scene="shapes", scene_size=32 if fast else 64,
-                    batch_rays=128 if fast else 256, eval_every=max(1, steps // 8),
-                    eval_views=1, checkpoint_every=steps)
+                    scene="shapes", scene_size=32 if fast else 64, batch_samples=FIT_SAMPLES,
+                    eval_every=max(1, steps // 8), eval_views=1, checkpoint_every=steps)
     return TrainConfig(**{**settings, **options})
 
 
@@ -278,13 +285,18 @@ def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds")
     return math.inf
 
 
-def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None = None,
+def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] | None = None,
                steps: int | None = None, scene_size: int | None = None) -> list[dict]:
     """The Fig. 2 comparison on the built-in ``shapes`` scene: each of ``models`` (default
     :data:`FIG2_MODELS`) trained by the trainer with ``nerf-edu train``'s settings
-    (:func:`fit_config`), interleaved; the last record of each gets the training time
-    (``time_to_frequency_psnr``), CPU time and steps it took to reach the first model's final
-    PSNR."""
+    (:func:`fit_config`), interleaved.
+
+    The last record of each model gets the training time (``time_to_frequency_psnr``), CPU
+    time and steps it took to reach the first model's final PSNR (``inf`` if it never did),
+    and, against the first model, the times to a **common** PSNR, the higher one both reach
+    (the lower of the two final PSNRs, ``common_psnr``): ``time_to_common_psnr`` (this model)
+    and ``frequency_time_to_common_psnr`` (the first model), with their CPU-time and steps
+    counterparts — the speed-up is their ratio."""
     data = fit_scene(fast, scene_size)
     steps = steps or (FAST_STEPS if fast else 600)
     models = models or FIG2_MODELS
@@ -292,13 +304,18 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict]] | None
                                 scene_size=scene_size or (32 if fast else 64), **options)
                for name, (model, field, options) in models.items()}
     out, _ = fit_interleaved(configs, data, desc="Fig. 2 (interleaved)")
-    first = next(iter(models))
-    target = max(r["psnr"] for r in out if r["method"] == first)
+    first = [r for r in out if r["method"] == next(iter(models))]
+    target = max(r["psnr"] for r in first)
     for name in models:
         hist = [r for r in out if r["method"] == name]
-        hist[-1]["time_to_frequency_psnr"] = time_to_reach(hist, target)
-        hist[-1]["cpu_time_to_frequency_psnr"] = time_to_reach(hist, target, key="cpu_seconds")
-        hist[-1]["steps_to_frequency_psnr"] = time_to_reach(hist, target, key="steps")
+        last = hist[-1]
+        common = min(max(r["psnr"] for r in hist), target)
+        last.update(common_psnr=common)
+        for key, what in (("seconds", "time_to"), ("cpu_seconds", "cpu_time_to"),
+                          ("steps", "steps_to")):
+            last[f"{what}_frequency_psnr"] = time_to_reach(hist, target, key=key)
+            last[f"{what}_common_psnr"] = time_to_reach(hist, common, key=key)
+            last[f"frequency_{what}_common_psnr"] = time_to_reach(first, common, key=key)
     return out
 
 

@@ -29,26 +29,23 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from nerf_edu.instrument import Report, Stopwatch, progress, record
-from nerf_edu.run.checkpoint import save_checkpoint
+from nerf_edu.instrument import Report, Stopwatch, record
 from nerf_edu.run.device import resolve_device
+from nerf_edu.run.loop import Step, StepRun
 from nerf_edu.run.metrics import psnr, ssim
 from nerf_edu.run.result import RunError, RunResult
 from nerf_edu.run.runs import (
     StepGuard,
-    lock_run_dir,
     open_run,
     prepare_run_dir,
     read_checkpoint,
     restore,
-    snapshot,
     take_step,
     write_png,
 )
@@ -222,28 +219,16 @@ def _read_history(run_dir: Path) -> list[dict]:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Step:
-    """One step of a :class:`Training`, as :meth:`Training.steps` yields it."""
-
-    step: int  #: its number, 1 … config.steps
-    loss: float  #: its loss (not finite: the step was skipped, nothing updated)
-    rays: int  #: rays in its batch
-    samples: int  #: field evaluations of its batch (density-only ones included)
-    seconds: float  #: wall seconds of the step (evaluation and checkpoint not included)
-    evaluation: dict | None  #: the metrics record this step wrote, if it evaluated
-    last: bool  #: the planned steps are done, or the time budget is spent
-
-
-class Training:
+class Training(StepRun):
     """One run of :func:`train`, a step at a time.
 
     Making one checks the model, prepares the run folder (``resume``: reads its newest
     checkpoint), loads the data and builds the model; nothing is written yet.
-    :meth:`steps` then trains, yielding a :class:`Step` after each step; :meth:`result` is the
-    run so far. :func:`train` runs every step; the benchmarks (Chapter 6's Fig. 2, Chapter 5's
-    grids against an MLP, ``bench skip``) drive several runs one step each in turn, so their
-    figures come from this code with the CLI's settings.
+    :meth:`~nerf_edu.run.loop.StepRun.steps` then trains, yielding a
+    :class:`~nerf_edu.run.loop.Step` after each step; :meth:`result` is the run so far.
+    :func:`train` runs every step; the benchmarks (Chapter 6's Fig. 2, Chapter 5's grids
+    against an MLP, ``bench skip``) drive several runs one step each in turn, so their figures
+    come from this code with the CLI's settings.
 
     >>> run = Training(TrainConfig(scene_size=16, steps=3, eval_every=3, batch_rays=16,
     ...                            n_coarse=4, n_fine=0, width=8, depth=1, eval_views=1))
@@ -252,6 +237,8 @@ class Training:
     >>> run.result().final["step"], run.finished
     (3, True)
     """
+
+    error = TrainError
 
     def __init__(self, config: TrainConfig, *, out: str | Path | None = None,
                  resume: bool = False, dataset=None, log=None,
@@ -355,13 +342,9 @@ class Training:
         if step % config.eval_every == 0 or last:
             evaluation = self._evaluate(last, loss, batch.samples)
         if self.run_dir is not None and (step % config.checkpoint_every == 0 or last):
-            save_checkpoint(self.checkpoints, step,
-                            snapshot(self.fields, self.optimizer, self.generator,
-                                     self.train_seconds, config, elapsed_seconds=self.elapsed,
-                                     cpu_seconds=self.cpu_seconds,
-                                     batch_rays=self.guard.batch_rays),
-                            keep=config.keep_checkpoints)
-            _write_metrics(self.run_dir, self.history)
+            self.save(self.fields, self.optimizer, self.generator, self.train_seconds,
+                      elapsed_seconds=self.elapsed, cpu_seconds=self.cpu_seconds,
+                      batch_rays=self.guard.batch_rays)
         return Step(step, loss, rays, batch.samples, sw.seconds, evaluation, last)
 
     def _evaluate(self, last: bool, loss: float, samples: int) -> dict:
@@ -394,27 +377,6 @@ class Training:
             write_png(self.run_dir / "renders" / f"step_{self.step_count:07d}.png",
                       torch.cat([ev["images"][0], self.data.val.images[0][::s, ::s]], dim=1))
         return rec
-
-    def steps(self, show_progress: bool = False) -> Iterator[Step]:
-        """Train until :attr:`finished` (or step ``until``), yielding each :class:`Step`.
-        The run folder is locked while it runs; a new run's folder is written at the first
-        step, once data and model are built (no empty runs)."""
-        config = self.config
-        with lock_run_dir(self.run_dir, TrainError, new_run=not self.resume):
-            if self.run_dir is not None and not self.resume:
-                self.checkpoints.mkdir(parents=True, exist_ok=True)
-                config.to_json(self.run_dir / "config.json")
-                self.resume = True  # a second call of steps() continues this run
-            with progress(total=config.steps, initial=self.step_count, desc=config.method,
-                          disable=not show_progress) as bar:
-                while not self.finished and (self.until is None
-                                             or self.step_count < self.until):
-                    step = self.step()
-                    bar.update(1)
-                    if step.evaluation is not None:
-                        bar.set_postfix(psnr=f"{step.evaluation['psnr']:.2f}")
-                    yield step
-            _write_metrics(self.run_dir, self.history)
 
     def result(self) -> TrainResult:
         """The run so far."""
