@@ -159,10 +159,11 @@ def bench_memory(resolutions=(16, 32, 64, 128, 256, 512), n_features: int = 4) -
 # Training on the built-in scene (Fig. 2, Chapter 5): the trainer's own steps
 # --------------------------------------------------------------------------------------------
 
-#: Learning rates of the fits: the grids train at instant-ngp's 1e-2; an MLP behind the
-#: frequency encoding diverges at that and at the CLI's default 5e-3 (held-out PSNR 8.5 →
-#: 1.2 dB after ~45 steps, loss 0.05 → 0.29, measured at 32 px) and learns fastest at 2e-3 of
-#: {5e-3, 2e-3, 1e-3}. Each decays tenfold over the run, as in ``nerf-edu train``.
+#: Learning rates of the fits: the grids train at instant-ngp's 1e-2; Fig. 2's MLP behind the
+#: frequency encoding diverges at the CLI's default 5e-3 (held-out PSNR 8.5 → 1.2 dB after ~45
+#: steps, loss 0.05 → 0.29, measured at 32 px) and learns fastest at 2e-3 of
+#: {5e-3, 2e-3, 1e-3}. Each decays exponentially to the CLI's ``lr_final`` (5e-4) over the
+#: run, as ``nerf-edu train --lr LR`` does.
 GRID_LR, MLP_LR = 1e-2, 2e-3
 
 #: The Fig. 2 contenders: name -> (``--model``, ``--field``, other options) of ``nerf-edu
