@@ -94,6 +94,25 @@ def test_samples_budget_sizes_the_batch_and_resumes_bit_for_bit(scene, tmp_path)
         rays[-1]
 
 
+def test_an_evaluation_that_spends_the_budget_still_ends_at_full_size(scene, tmp_path,
+                                                                      monkeypatch):
+    """A periodic (strided) evaluation that uses up max_seconds ends the run at that step, with
+    the full-size evaluation and a checkpoint — not with the strided record as the last."""
+    from nerf_edu.train import trainer
+
+    real = trainer.evaluate
+
+    def slow_periodic(*args, **kwargs):  # periodic evaluations report 100 s
+        out = real(*args, **kwargs)
+        return {**out, "seconds": 100.0} if kwargs.get("max_pixels") is not None else out
+
+    monkeypatch.setattr(trainer, "evaluate", slow_periodic)
+    cfg = TrainConfig(steps=10**9, max_seconds=50.0, eval_every=3, eval_pixels=100, **TINY)
+    result = train(cfg, out=tmp_path / "t", dataset=scene, show_progress=False)
+    assert [(r["step"], r["eval_stride"]) for r in result.history] == [(3, 2), (3, 1)]
+    assert load_checkpoint(latest_checkpoint(tmp_path / "t" / "checkpoints"))["step"] == 3
+
+
 def test_time_budget_stops_evaluates_at_full_size_and_saves(scene, tmp_path):
     cfg = TrainConfig(steps=10**9, max_seconds=2.0, eval_every=3, eval_pixels=100, **TINY)
     result = train(cfg, out=tmp_path / "t", dataset=scene, show_progress=False)

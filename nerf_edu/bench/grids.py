@@ -29,8 +29,10 @@ import torch
 from nerf_edu import kernels
 from nerf_edu.fields import HashGrid, VoxelGrid
 from nerf_edu.fields.hashgrid import HASH_IMPLEMENTATIONS
+from nerf_edu.fields.voxel import voxel_memory_bytes
 from nerf_edu.instrument import Report, Stopwatch, measure, progress, record
 from nerf_edu.render.occupancy import render_packed_image
+from nerf_edu.train import TrainConfig, Training, load_dataset
 
 __all__ = [
     "COLUMNS",
@@ -141,8 +143,6 @@ def bench_memory(resolutions=(16, 32, 64, 128, 256, 512), n_features: int = 4) -
     """Parameters and bytes against resolution: a dense N³ grid (F = 4) against a hash grid whose
     finest level is N (16 levels × 2 features, T = 2^19). Sizes only; nothing is allocated for
     the dense grids beyond what fits."""
-    from nerf_edu.fields.voxel import voxel_memory_bytes
-
     out = []
     for n in resolutions:
         params = n_features * (n + 1) ** 3
@@ -201,8 +201,6 @@ def fit_config(model: str, field: Mapping[str, Any], *, steps: int, fast: bool =
     pruned yet (every ray takes ~142 samples), ~1300 once it has (~12 per ray). A fixed 256
     rays learned less in the same steps (600 steps at 64 px: hash 20.2 against 23.1 dB,
     frequency 22.6 against 24.6 dB)."""
-    from nerf_edu.train import TrainConfig
-
     settings = dict(model=model, field=copy.deepcopy(dict(field)), steps=steps,
                     scene="shapes", scene_size=32 if fast else 64, batch_samples=FIT_SAMPLES,
                     eval_every=max(1, steps // 8), eval_views=1, checkpoint_every=steps)
@@ -211,8 +209,6 @@ def fit_config(model: str, field: Mapping[str, Any], *, steps: int, fast: bool =
 
 def changed_options(config) -> dict:
     """The options of ``config`` that differ from ``TrainConfig()``'s (``field`` as given)."""
-    from nerf_edu.train import TrainConfig
-
     default = TrainConfig(model=config.model).to_dict()
     return {k: v for k, v in config.to_dict().items() if v != default[k] or k == "model"}
 
@@ -230,8 +226,6 @@ def fit_interleaved(configs: Mapping[str, Any], data, desc: str = "fits"
     ``samples_per_ray``, …) with ``method`` the name, ``steps``, ``params``, ``kind="fit"``,
     ``samples`` per ray and ``options`` (the non-default options) — and the
     :class:`~nerf_edu.train.Training` of each name (its trained fields)."""
-    from nerf_edu.train import Training
-
     runs = {name: Training(cfg, dataset=data) for name, cfg in configs.items()}
     steps = {name: run.steps() for name, run in runs.items()}
     records: dict[str, list[dict]] = {name: [] for name in runs}
@@ -322,8 +316,6 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] 
 
 def fit_scene(fast: bool, scene_size: int | None = None):
     """The built-in ``shapes`` scene the fits train on (32 px in FAST mode, else 64)."""
-    from nerf_edu.train import TrainConfig, load_dataset
-
     return load_dataset(TrainConfig(scene="shapes", scene_size=scene_size or (32 if fast else 64)))
 
 

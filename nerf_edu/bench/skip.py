@@ -29,7 +29,9 @@ from nerf_edu.bench.grids import (
     render_view,
 )
 from nerf_edu.instrument import Report, Stopwatch, record
-from nerf_edu.render.occupancy import OccupancyGrid
+from nerf_edu.render.occupancy import OccupancyGrid, grid_coverage
+from nerf_edu.run.metrics import psnr
+from nerf_edu.train.models import GridModel
 
 __all__ = ["COLUMNS", "SWITCHES", "plot", "run"]
 
@@ -44,9 +46,6 @@ SWITCHES = {"no skip": (False, 0.0), "occupancy grid": (True, 0.0),
 
 
 def run(fast: bool = False) -> Report:
-    from nerf_edu.run.metrics import psnr
-    from nerf_edu.train.models import GridModel
-
     report = Report("skip")
     data = fit_scene(fast)
     steps = FAST_STEPS if fast else 400
@@ -74,7 +73,7 @@ def run(fast: bool = False) -> Report:
     for k in range(RENDER_GRID_UPDATES):
         grid.update(k, field.density, step_size, generator=generator)
     views = min(2 if fast else 4, len(data.val))
-    report.extend(_grid_updates(field, data, step_size, views, psnr))
+    report.extend(_grid_updates(field, data, step_size, views))
     rows = []
     for name, (use_grid, eps) in SWITCHES.items():
         total, scores = 0, []
@@ -99,14 +98,12 @@ def run(fast: bool = False) -> Report:
     return report
 
 
-def _grid_updates(field, data, step_size: float, views: int, psnr) -> list[dict]:
+def _grid_updates(field, data, step_size: float, views: int) -> list[dict]:
     """``kind="grid"``: render-time grids built from 1, 4 and :data:`RENDER_GRID_UPDATES` full
     updates of the trained field (each update: one random point per cell): what building one
     costs (seconds), how many of the cells that matter it leaves unmarked and how many of the
     points with σ > 0 fall in them (:func:`~nerf_edu.render.occupancy.grid_coverage`, 32 points
     per cell), and what that does to the held-out views (grid on, no termination)."""
-    from nerf_edu.render.occupancy import grid_coverage
-
     out = []
     for updates in (1, 4, RENDER_GRID_UPDATES):
         grid = OccupancyGrid(data.aabb, resolution=32, warmup_steps=updates)

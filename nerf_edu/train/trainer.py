@@ -341,6 +341,9 @@ class Training(StepRun):
         evaluation = None
         if step % config.eval_every == 0 or last:
             evaluation = self._evaluate(last, loss, batch.samples)
+            if not last and self.finished:  # that evaluation spent the rest of max_seconds:
+                last = True  # the run ends here, with its full-size evaluation
+                evaluation = self._evaluate(last, loss, batch.samples)
         if self.run_dir is not None and (step % config.checkpoint_every == 0 or last):
             self.save(self.fields, self.optimizer, self.generator, self.train_seconds,
                       elapsed_seconds=self.elapsed, cpu_seconds=self.cpu_seconds,
