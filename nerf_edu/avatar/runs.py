@@ -14,6 +14,7 @@ from nerf_edu.avatar.frames import FrameStore
 from nerf_edu.avatar.insta import InstaFrames, open_insta
 from nerf_edu.avatar.train import (
     AvatarResult,
+    AvatarTraining,
     FrameRenders,
     build_field,
     evaluate_avatar,
@@ -21,9 +22,9 @@ from nerf_edu.avatar.train import (
     render_frame,
     train_avatar,
 )
-from nerf_edu.instrument import Report, progress, record
+from nerf_edu.instrument import progress, record
 from nerf_edu.run.device import resolve_device
-from nerf_edu.run.runs import open_run, read_run_config, restore
+from nerf_edu.run.runs import open_run, read_metrics, read_run_config, restore, write_metrics
 
 __all__ = ["evaluate_avatar_run", "is_avatar_run", "is_insta_folder", "load_avatar_run",
            "main_job", "render_avatar_run", "summary"]
@@ -54,9 +55,7 @@ def evaluate_avatar_run(run_dir: str | Path, device: str = "auto",
                  eval_seconds=ev["seconds"],
                  dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
                  evaluation="eval")
-    path = run_dir / "metrics.json"
-    history = Report.from_json(path).records if path.is_file() else []
-    Report("avatar-train", history + [rec]).to_json(path)
+    write_metrics(run_dir, AvatarTraining.report_name, read_metrics(run_dir) + [rec])
     return rec
 
 

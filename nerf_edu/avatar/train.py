@@ -47,7 +47,7 @@ from nerf_edu.avatar.field import DEFAULT_AVATAR_CONFIG, AvatarField, mouth_regi
 from nerf_edu.avatar.frames import FrameStore
 from nerf_edu.avatar.insta import InstaFrames, open_insta
 from nerf_edu.data.errors import DatasetError
-from nerf_edu.instrument import Report, Stopwatch, progress, record
+from nerf_edu.instrument import Stopwatch, progress, record
 from nerf_edu.run.device import resolve_device
 from nerf_edu.run.loop import Step, StepRun
 from nerf_edu.run.metrics import psnr, ssim
@@ -56,6 +56,7 @@ from nerf_edu.run.runs import (
     StepGuard,
     prepare_run_dir,
     read_checkpoint,
+    read_metrics,
     restore,
     take_step,
     undo_new_run,
@@ -349,9 +350,7 @@ class AvatarTraining(StepRun):
         if state is not None:
             restore(state, ckpt, {"field": self.field}, self.optimizer, self.generator)
             self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
-            path = self.run_dir / "metrics.json"
-            self.history = [r for r in (Report.from_json(path).records if path.is_file() else [])
-                            if r.get("step", 0) <= self.step_count]
+            self.history = read_metrics(self.run_dir, until_step=self.step_count)
         self.checkpoints = None if self.run_dir is None else self.run_dir / "checkpoints"
         self.guard = StepGuard(config.batch_rays, checkpoints=self.checkpoints,
                                error=AvatarError, log=log, lr=config.lr)

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
-from nerf_edu.instrument import Report, progress
+from nerf_edu.instrument import progress
 from nerf_edu.run.checkpoint import save_checkpoint
 from nerf_edu.run.result import RunError
-from nerf_edu.run.runs import lock_run_dir, snapshot
+from nerf_edu.run.runs import lock_run_dir, snapshot, write_metrics
 
 __all__ = ["Step", "StepRun"]
 
@@ -96,7 +96,7 @@ class StepRun:
     def write_metrics(self) -> None:
         """``RUN/metrics.json``: every evaluation record so far (nothing without a folder)."""
         if self.run_dir is not None:
-            Report(self.report_name, self.history).to_json(self.run_dir / "metrics.json")
+            write_metrics(self.run_dir, self.report_name, self.history)
 
     def save(self, modules: dict, optimizer: torch.optim.Optimizer, generator: torch.Generator,
              train_seconds: float, **extra) -> None:

@@ -41,11 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from nerf_edu.instrument import Report
 from nerf_edu.run.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
 __all__ = ["StepGuard", "is_out_of_memory", "lock_run_dir", "open_run", "prepare_run_dir",
-           "read_checkpoint", "read_run_config", "restore", "snapshot", "take_step",
-           "undo_new_run", "write_png"]
+           "read_checkpoint", "read_metrics", "read_run_config", "restore", "snapshot",
+           "take_step", "undo_new_run", "write_metrics", "write_png"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,6 +171,20 @@ def undo_new_run(run_dir: Path | None, errors: tuple[type[BaseException], ...],
                 with contextlib.suppress(OSError):
                     run_dir.rmdir()
         raise
+
+
+def read_metrics(run_dir: Path, until_step: int | None = None) -> list[dict]:
+    """The evaluation records of ``RUN/metrics.json`` ([] when there is none yet), those after
+    ``until_step`` left out (what a resumed run keeps of a run that went on past its
+    checkpoint)."""
+    path = Path(run_dir) / "metrics.json"
+    records = Report.from_json(path).records if path.is_file() else []
+    return [r for r in records if until_step is None or r.get("step", 0) <= until_step]
+
+
+def write_metrics(run_dir: Path, name: str, history: list[dict]) -> None:
+    """``RUN/metrics.json``: the report ``name`` of the records ``history`` (atomic)."""
+    Report(name, history).to_json(Path(run_dir) / "metrics.json")
 
 
 def write_png(path: Path, image: torch.Tensor) -> None:

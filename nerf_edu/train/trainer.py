@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nerf_edu.instrument import Report, Stopwatch, record
+from nerf_edu.instrument import Stopwatch, record
 from nerf_edu.run.device import resolve_device
 from nerf_edu.run.loop import Step, StepRun
 from nerf_edu.run.metrics import psnr, ssim
@@ -45,8 +45,10 @@ from nerf_edu.run.runs import (
     open_run,
     prepare_run_dir,
     read_checkpoint,
+    read_metrics,
     restore,
     take_step,
+    write_metrics,
     write_png,
 )
 from nerf_edu.run.schedule import learning_rate
@@ -204,16 +206,6 @@ def _targets(colors: torch.Tensor, idx: torch.Tensor, background: torch.Tensor,
     return colors[idx] + (1 - alphas[idx])[:, None] * (bg - background), bg
 
 
-def _write_metrics(run_dir: Path | None, history: list[dict]) -> None:
-    if run_dir is not None:
-        Report("train", history).to_json(run_dir / "metrics.json")
-
-
-def _read_history(run_dir: Path) -> list[dict]:
-    path = run_dir / "metrics.json"
-    return Report.from_json(path).records if path.is_file() else []
-
-
 # --------------------------------------------------------------------------------------------
 # The loop, a step at a time
 # --------------------------------------------------------------------------------------------
@@ -276,8 +268,7 @@ class Training(StepRun):
             self.cpu_seconds = float(state.get("cpu_seconds", 0.0))
             if self.budget:
                 batch_rays = int(state.get("batch_rays", batch_rays))
-            self.history = [r for r in _read_history(self.run_dir)
-                            if r.get("step", 0) <= self.step_count]
+            self.history = read_metrics(self.run_dir, until_step=self.step_count)
         self.aabb, self.background = data.aabb.to(device), data.background.to(device)
         self.origins, self.directions, self.colors = (x.to(device)
                                                       for x in data.train.all_rays())
@@ -447,9 +438,9 @@ def evaluate_run(run_dir: str | Path, split: str = "test", device: str = "auto",
     rec = record(config.method, seconds=float(state["train_seconds"]), psnr=ev["psnr"],
                  ssim=ev["ssim"], step=int(state["step"]), split=split, views=ev["views"],
                  eval_seconds=ev["seconds"], skipped_fraction=ev["skipped_fraction"])
-    history = [r for r in _read_history(run_dir)
+    history = [r for r in read_metrics(run_dir)
                if not (r.get("split") == split and r.get("step") == rec["step"])]
-    _write_metrics(run_dir, history + [rec])
+    write_metrics(run_dir, "train", history + [rec])
     return rec
 
 
