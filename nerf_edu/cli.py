@@ -130,6 +130,34 @@ def _options_of(trainer: str) -> tuple[str, ...]:
     return tuple(k for k in (*_TRAIN_OPTIONS, *_AVATAR_FLAGS) if k in fields)
 
 
+#: Train options that are switches on the command line: option -> (flag when true, when false).
+_SWITCHES = {"occupancy": (None, "--no-occupancy"), "strict": ("--strict", None),
+             "allow_outside_paths": ("--allow-outside-paths", None),
+             "random_background": ("--random-background", "--no-random-background")}
+
+
+def train_command(options: dict) -> str:
+    """The ``nerf-edu train`` command line of ``options`` (config field -> value, e.g. what
+    differs from ``TrainConfig()``), shell-quoted: switches as their flags, dicts as JSON.
+
+    >>> print(train_command({"model": "ngp", "field": {"encoding": {"n_levels": 4}},
+    ...                      "steps": 120, "occupancy": False}))
+    nerf-edu train --model ngp --field '{"encoding": {"n_levels": 4}}' --steps 120 --no-occupancy
+    """
+    import json
+    import shlex
+
+    words = ["nerf-edu", "train"]
+    for name, value in options.items():
+        if name in _SWITCHES:
+            flag = _SWITCHES[name][0 if value else 1]
+            words += [flag] if flag is not None and value is not None else []
+        else:
+            text = json.dumps(value) if isinstance(value, (dict, list)) else str(value)
+            words += ["--" + name.replace("_", "-"), shlex.quote(text)]
+    return " ".join(words)
+
+
 def _wants_avatar(args: argparse.Namespace) -> bool:
     from nerf_edu.avatar.config import AVATAR_MODELS
     from nerf_edu.avatar.runs import is_avatar_run, is_insta_folder

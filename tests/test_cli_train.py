@@ -121,3 +121,22 @@ def test_train_options_are_config_fields_and_trainers_are_read_from_them():
     assert set(cli._options_of("avatar")) == options & avatar
     assert {"expression", "frames_per_step"} <= set(cli._options_of("avatar")) - nerf
     assert {"max_seconds", "batch_samples"} <= set(cli._options_of("nerf")) - avatar
+
+
+def test_train_command_parses_back_to_its_options():
+    """cli.train_command writes what `nerf-edu train` reads: the parser gives back every option
+    (switches through their flags, the field as JSON, a quoted value as itself)."""
+    import shlex
+
+    from nerf_edu.cli import build_parser, train_command
+
+    options = {"model": "ngp", "field": {"encoding": {"otype": "Frequency", "n_frequencies": 8}},
+               "steps": 120, "lr": 0.002, "occupancy": False, "random_background": False,
+               "strict": True, "scene": "sphere"}
+    words = shlex.split(train_command(options))
+    assert words[:2] == ["nerf-edu", "train"]
+    args = build_parser().parse_args(words[1:])
+    assert json.loads(args.field) == options["field"]
+    assert (args.model, args.steps, args.lr, args.scene) == ("ngp", 120, 0.002, "sphere")
+    assert args.no_occupancy and args.random_background is False and args.strict
+    assert train_command({"occupancy": True, "random_background": None}) == "nerf-edu train"
