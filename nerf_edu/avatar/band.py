@@ -25,7 +25,44 @@ reach that box at all; the rest of the image is background without a single quer
 :func:`march_rays` puts it together for a batch of rays of one frame: ``n_samples`` stratified
 samples between the box's entry and exit, the voxel test, the exact query for the survivors,
 the threshold, and the map of the kept samples into the canonical space through their nearest
-triangle (:mod:`nerf_edu.avatar.deform`).
+triangle (:mod:`nerf_edu.avatar.deform`: the affine map, or INSTA's blend over the nearest
+triangle and its neighbours).
+
+**Occlusion behind the first hit.** A ray that meets the tracked mesh first at
+:math:`t_h`, on a triangle of unit normal :math:`\hat{\mathbf n}`, cannot see far behind it.
+How far? The true surface lies within :math:`\epsilon` of the mesh (the band's own
+assumption). Near the hit, take the mesh to be the plane of the hit triangle: the true surface
+then lies in the slab :math:`|\hat{\mathbf n}\cdot(\mathbf x - \mathbf x_h)| \le \epsilon`
+and separates its two faces (what lies more than :math:`\epsilon` in front of the mesh is
+outside the head, what lies more than :math:`\epsilon` behind it inside). Along the ray the
+height over the plane changes at the rate :math:`|\hat{\mathbf d}\cdot\hat{\mathbf n}| =
+\sin\theta`, :math:`\theta` the angle between the ray and the plane, so the ray leaves the
+slab at
+
+.. math:: t_h + \frac{\epsilon}{\sin\theta}
+
+and has crossed the true surface by then; nothing behind that is seen. :func:`march_rays`
+keeps the segments that start before
+:math:`t_h + \epsilon / \max(\sin\theta, \sin\theta_{\min})`
+(:func:`occlusion_bound`; the floor :data:`MIN_GRAZING_SIN` = sin 1° keeps the bound finite,
+and a bound past the ray's far end skips nothing). Head-on (:math:`\theta` = 90°) that is
+:math:`t_h + \epsilon`; at 5° it is :math:`t_h + 11.5\,\epsilon`. A flat
+:math:`t_h + \epsilon` is right only head-on: at grazing incidence a surface
+:math:`\epsilon/2` below the mesh is met :math:`\epsilon/(2\sin\theta)` behind the hit,
+and a flat cut drops it.
+
+What the bound does not cover is the plane itself. On a convex patch — most of a head — the
+mesh curves away below the tangent plane: over the reach :math:`L = \epsilon/\sin\theta`
+along the ray a surface of radius of curvature :math:`R` falls about :math:`L^2/2R` below the
+plane, so a point the plane puts :math:`\epsilon` deep is only about
+:math:`\epsilon\,(1 - \epsilon/(2R\sin^2\theta))` inside the mesh. The bound is close
+while :math:`\sin^2\theta \gg \epsilon/2R` (:math:`\sin\theta \gg 0.4` for
+:math:`\epsilon` = 2.5 cm, :math:`R` = 8 cm) and too short for rays that graze a silhouette;
+such a ray can pass the true surface by altogether, and a surface behind it that is also
+within :math:`\epsilon` of the mesh (an ear behind a cheek) is then skipped wrongly. A surface
+that curves back within :math:`\epsilon` — an ear's rim, the lips, an eyelid — can be crossed
+and left again inside the slab, with the same effect. On a concave patch the mesh curves up
+towards the ray and the true surface is met sooner: there the bound is conservative.
 """
 
 from __future__ import annotations
@@ -38,15 +75,26 @@ import torch
 from torch import Tensor
 
 from nerf_edu.avatar.deform import (
+    DEFORMATIONS,
     INSTA_DISTANCE_THRESHOLD_M,
+    SimilarityFrames,
     TriangleFrames,
+    blend_matrices,
+    blend_triangles,
+    insta_frames,
     map_directions,
+    map_directions_insta,
     map_points,
+    map_points_insta,
     triangle_frames,
 )
 from nerf_edu.render.rays import Intrinsics, ray_aabb
 
-__all__ = ["BandGrid", "RaySamples", "march_rays"]
+__all__ = ["MIN_GRAZING_SIN", "BandGrid", "RaySamples", "march_rays", "occlusion_bound"]
+
+#: The floor of :math:`\sin\theta` in the occlusion bound :math:`t_h + \epsilon/\sin\theta`:
+#: sin 1°, so that a ray along the hit triangle's plane gets a finite bound (57 ε).
+MIN_GRAZING_SIN = math.sin(math.radians(1.0))
 
 #: The eight children of a cube, as offsets of their integer coordinates.
 _CHILDREN = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
@@ -169,6 +217,50 @@ class RaySamples(NamedTuple):
         return self.t_ends - self.t_starts
 
 
+def occlusion_bound(t_hit: Tensor, hit_triangle: Tensor, directions: Tensor,
+                    vertices: Tensor, triangles: Tensor,
+                    threshold: float = INSTA_DISTANCE_THRESHOLD_M, *,
+                    min_sin: float = MIN_GRAZING_SIN) -> Tensor:
+    r"""(R,) the farthest :math:`t` along each ray at which it can still see a surface within
+    ``threshold`` of the mesh (see the module docstring):
+
+    .. math::
+
+        t_h + \frac{\epsilon}{\lVert\mathbf d\rVert\,\max(\sin\theta,\ \sin\theta_{\min})},
+        \qquad \sin\theta = \frac{|\mathbf d\cdot\hat{\mathbf n}|}{\lVert\mathbf d\rVert},
+
+    ``t_hit`` (R,) and ``hit_triangle`` (R,) the first hit of the rays ``directions`` (R, 3)
+    on the mesh ``vertices`` (V, 3), ``triangles`` (F, 3)
+    (:meth:`~nerf_edu.avatar.bvh.MeshBVH.first_hit_triangle`; :math:`t` in units of
+    :math:`\lVert\mathbf d\rVert`), ``threshold`` :math:`\epsilon` (metres), ``min_sin``
+    :math:`\sin\theta_{\min}`. ``inf`` for rays that miss (triangle −1). Never below the flat
+    :math:`t_h + \epsilon/\lVert\mathbf d\rVert`: :math:`\sin\theta` is clamped to at most 1.
+
+    >>> v = torch.tensor([[0., 0, 0], [1, 0, 0], [0, 1, 0]], dtype=torch.float64)
+    >>> d = torch.tensor([[0.0, 0.6, -0.8], [0.0, 0.0, -1.0]], dtype=torch.float64)
+    >>> occlusion_bound(torch.tensor([1.0, 1.0], dtype=torch.float64), torch.tensor([0, -1]),
+    ...                 d, v, torch.tensor([[0, 1, 2]]), 0.02).tolist()   # 1 + 0.02 / 0.8
+    [1.025, inf]
+    """
+    if not (threshold > 0 and 0 < min_sin <= 1):
+        raise ValueError(f"occlusion_bound: 'threshold' must be positive and 'min_sin' in (0, 1], "
+                         f"got {threshold!r} and {min_sin!r}")
+    t_hit = torch.as_tensor(t_hit)
+    bound = torch.full_like(t_hit, math.inf)
+    hit = (hit_triangle >= 0) & torch.isfinite(t_hit)
+    if bool(hit.any()):
+        tri = triangles.to(t_hit.device)[hit_triangle[hit]]
+        v = vertices.to(t_hit.device, t_hit.dtype)
+        normal = torch.linalg.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+        d = directions[hit].to(t_hit.dtype)
+        length = normal.norm(dim=-1) * d.norm(dim=-1)
+        sin = torch.where(length > 0, (d * normal).sum(-1).abs() / length.clamp(min=1e-300),
+                          torch.zeros_like(length))
+        bound[hit] = t_hit[hit] + threshold / (sin.clamp(min=min_sin, max=1.0)
+                                               * d.norm(dim=-1))
+    return bound
+
+
 def march_rays(
     origins: Tensor,
     directions: Tensor,
@@ -182,6 +274,8 @@ def march_rays(
     threshold: float = INSTA_DISTANCE_THRESHOLD_M,
     jitter: Tensor | None = None,
     occlusion: bool = True,
+    deformation: str = "affine",
+    adjacency: Tensor | None = None,
 ) -> RaySamples:
     r"""Samples of rays (R, 3) of one frame that lie within ``threshold`` of its mesh.
 
@@ -193,16 +287,39 @@ def march_rays(
     from ``index`` on the frame's mesh (``vertices`` (V, 3), ``triangles`` (F, 3)), and those
     within ``threshold`` are mapped into the canonical space through the frames of their
     nearest triangle — deformed, from ``vertices``, and ``canonical`` (None: keep world
-    coordinates, the static baseline). Float64 throughout; points and directions are
-    returned in float32, the field's dtype.
+    coordinates, the static baseline). ``deformation`` (one of
+    :data:`~nerf_edu.avatar.deform.DEFORMATIONS`) picks the map: ``"affine"``, through the
+    nearest triangle's affine frame (``canonical`` a
+    :class:`~nerf_edu.avatar.deform.TriangleFrames`), or ``"insta"``, INSTA's blend of the
+    similarity frames of the nearest triangle and its neighbours (``canonical`` the
+    :class:`~nerf_edu.avatar.deform.SimilarityFrames` of
+    :func:`~nerf_edu.avatar.deform.insta_frames` on the canonical mesh, ``adjacency`` (F, 3)
+    from :func:`~nerf_edu.avatar.deform.triangle_adjacency`). Float64 throughout; points and
+    directions are returned in float32, the field's dtype.
 
-    ``occlusion``: a ray that hits the mesh keeps no segment that starts more than
-    ``threshold`` behind its first hit (:meth:`~nerf_edu.avatar.bvh.MeshBVH.first_hit`, the
-    same tree cast as a ray): the surface lies within ``threshold`` of the tracked mesh (the
-    band's own assumption), so what lies deeper behind the first surface is hidden by it —
-    the back of the head, the far side of an ear. The spacing of the samples is unchanged;
-    those behind are simply never queried.
+    ``occlusion``: a ray that hits the mesh keeps no segment that starts beyond
+    :math:`t_h + \epsilon/\max(\sin\theta, \sin\theta_{\min})`, with :math:`t_h` its first
+    hit (:meth:`~nerf_edu.avatar.bvh.MeshBVH.first_hit_triangle`, the same tree cast as a ray)
+    and :math:`\theta` the angle between the ray and the hit triangle's plane
+    (:func:`occlusion_bound`): the surface lies within ``threshold`` of the tracked mesh (the
+    band's own assumption), so a ray has crossed it once it is ``threshold`` deep behind the
+    hit triangle's plane, :math:`\epsilon/\sin\theta` along the ray; what lies behind is
+    hidden — the back of the head, the far side of an ear. The module docstring derives the
+    bound and says where the plane it assumes is not enough (rays grazing a convex
+    silhouette). The spacing of the samples is unchanged; those behind are simply never
+    queried.
     """
+    if deformation not in DEFORMATIONS:
+        raise ValueError(f"march_rays: 'deformation' must be one of {DEFORMATIONS}, got "
+                         f"{deformation!r}; use one of those")
+    insta = canonical is not None and deformation == "insta"
+    if insta and (not isinstance(canonical, SimilarityFrames) or adjacency is None):
+        raise ValueError("march_rays: deformation 'insta' needs 'canonical' = insta_frames("
+                         "canonical vertices, triangles) and 'adjacency' = "
+                         "triangle_adjacency(triangles); pass both")
+    if canonical is not None and not insta and not isinstance(canonical, TriangleFrames):
+        raise ValueError("march_rays: deformation 'affine' needs 'canonical' = "
+                         "triangle_frames(canonical vertices, triangles); pass that")
     o = origins.to(torch.float64).reshape(-1, 3)
     d = directions.to(torch.float64).reshape(-1, 3)
     device = o.device
@@ -215,8 +332,12 @@ def march_rays(
     t0 = near[rays, None] + i * delta[:, None]  # (R', N) segment starts
     t = t0 + xi * delta[:, None]
     visible = torch.ones_like(t, dtype=torch.bool)
-    if occlusion and len(rays):  # nothing deeper than threshold behind the first hit is seen
-        visible = t0 <= (index.first_hit(o[rays], d[rays]).to(device) + threshold)[:, None]
+    if occlusion and len(rays):  # nothing is seen once the ray is threshold deep behind the hit
+        t_hit, hit_tri = index.first_hit_triangle(o[rays], d[rays])
+        bound = occlusion_bound(t_hit.to(device, torch.float64), hit_tri.to(device), d[rays],
+                                vertices.to(device, torch.float64), triangles.to(device),
+                                threshold)
+        visible = t0 <= bound[:, None]
     p = o[rays, None] + t[..., None] * d[rays, None]
     ray_id = rays[:, None].expand_as(t).reshape(-1)
     flat = p.reshape(-1, 3)
@@ -226,7 +347,17 @@ def march_rays(
     sel, tri = cand[keep], tri.to(device)[keep]
     pts, ray_k = flat[sel], ray_id[sel]
     dirs = d[ray_k]
-    if canonical is not None:
+    if insta:  # frames of the blended triangles only, each once
+        ids = blend_triangles(tri, adjacency.to(device))
+        used, inverse = torch.unique(ids.clamp(min=0), return_inverse=True)
+        local = torch.where(ids < 0, -1, inverse)
+        canon = SimilarityFrames(*(x[used] for x in canonical))
+        deformed = insta_frames(vertices.to(device, torch.float64), triangles[used],
+                                canonical_area=canon.area)
+        blend = blend_matrices(pts, local, deformed, canon)
+        dirs = map_directions_insta(dirs, pts, local, deformed, canon, matrices=blend)
+        pts = map_points_insta(pts, local, deformed, canon, matrices=blend)
+    elif canonical is not None:
         deformed = triangle_frames(vertices.to(device, torch.float64), triangles[tri])
         canon = TriangleFrames(*(x[tri] for x in canonical))
         local = torch.arange(len(tri), device=device)

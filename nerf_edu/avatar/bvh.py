@@ -159,14 +159,23 @@ class MeshBVH:
     def first_hit(self, origins: Tensor, directions: Tensor) -> Tensor:
         """(R,) distance along each ray (R, 3) to the first triangle it hits (``inf`` for rays
         that miss), on the rays' device: the same tree, cast instead of queried."""
+        return self.first_hit_triangle(origins, directions)[0]
+
+    def first_hit_triangle(self, origins: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
+        """``(t (R,), triangle (R,) int64)``: :meth:`first_hit`'s distance along each ray (in
+        units of the direction's length; ``inf`` for rays that miss) and the triangle hit there
+        (−1 for a miss), on the rays' device — libigl's ``intersect_ray_first``."""
         o = np.ascontiguousarray(origins.detach().to("cpu", torch.float64).numpy().reshape(-1, 3))
         d = np.ascontiguousarray(directions.detach().to("cpu", torch.float64).numpy()
                                  .reshape(-1, 3))
         if len(o) == 0:
-            return torch.zeros(0, dtype=origins.dtype, device=origins.device)
+            return (torch.zeros(0, dtype=origins.dtype, device=origins.device),
+                    torch.zeros(0, dtype=torch.int64, device=origins.device))
         tri, t, _ = self._tree.intersect_ray_first(self.vertices, self.triangles, o, d)
+        tri = np.asarray(tri, dtype=np.int64)
         t = np.where(tri >= 0, t, np.inf)
-        return torch.from_numpy(t).to(origins.device, origins.dtype)
+        return (torch.from_numpy(t).to(origins.device, origins.dtype),
+                torch.from_numpy(np.where(tri >= 0, tri, -1)).to(origins.device))
 
     def query(self, points: np.ndarray, max_distance: float | None = None) -> NearestResult:
         """Nearest triangle of each point (..., 3), as
@@ -263,28 +272,36 @@ class WarpMeshBVH:
             @wp.kernel
             def first_hit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
                                  directions: wp.array(dtype=wp.vec3), max_t: float,
-                                 t: wp.array(dtype=float)):
+                                 t: wp.array(dtype=float), face: wp.array(dtype=wp.int64)):
                 i = wp.tid()
                 q = wp.mesh_query_ray(mesh, origins[i], directions[i], max_t)
                 if q.result:
                     t[i] = q.t
+                    face[i] = wp.int64(q.face)
                 else:
                     t[i] = wp.inf
+                    face[i] = wp.int64(-1)
 
             cls._ray_kernel = first_hit_kernel
         return cls._ray_kernel
 
     def first_hit(self, origins: Tensor, directions: Tensor) -> Tensor:
+        return self.first_hit_triangle(origins, directions)[0]
+
+    def first_hit_triangle(self, origins: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
+        """As :meth:`MeshBVH.first_hit_triangle`, through Warp's ``mesh_query_ray`` (float32)."""
         wp = self._wp
         o = origins.detach().to(self.device, torch.float32).contiguous().reshape(-1, 3)
         d = directions.detach().to(self.device, torch.float32).contiguous().reshape(-1, 3)
         t = torch.empty(len(o), dtype=torch.float32, device=self.device)
+        face = torch.empty(len(o), dtype=torch.int64, device=self.device)
         if len(o):
             wp.launch(self._get_ray_kernel(), dim=len(o),
                       inputs=[self._mesh.id, wp.from_torch(o, dtype=wp.vec3),
-                              wp.from_torch(d, dtype=wp.vec3), 1e6, wp.from_torch(t)],
+                              wp.from_torch(d, dtype=wp.vec3), 1e6, wp.from_torch(t),
+                              wp.from_torch(face)],
                       device=self._wdev)
-        return t.to(origins.device, origins.dtype)
+        return t.to(origins.device, origins.dtype), face.to(origins.device)
 
     def query(self, points: np.ndarray, max_distance: float | None = None) -> NearestResult:
         pts = np.asarray(points, dtype=np.float64)
@@ -317,8 +334,13 @@ class _KdTreeBVH(NearestTriangle):
     def first_hit(self, origins: Tensor, directions: Tensor) -> Tensor:
         """No ray casting here: every ray is treated as missing the mesh (nothing is skipped
         as occluded, which is always safe)."""
-        return torch.full(origins.shape[:-1], float("inf"), dtype=origins.dtype,
-                          device=origins.device)
+        return self.first_hit_triangle(origins, directions)[0]
+
+    def first_hit_triangle(self, origins: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
+        """Every ray a miss: ``(inf, -1)`` for each."""
+        return (torch.full(origins.shape[:-1], float("inf"), dtype=origins.dtype,
+                           device=origins.device),
+                torch.full(origins.shape[:-1], -1, dtype=torch.int64, device=origins.device))
 
 
 def make_bvh(vertices, triangles, *, device: torch.device | str = "cpu",

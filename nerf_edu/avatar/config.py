@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from nerf_edu.avatar.bvh import BVH_BACKENDS
-from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M
+from nerf_edu.avatar.deform import DEFORMATIONS, INSTA_DISTANCE_THRESHOLD_M
 from nerf_edu.avatar.field import CONDITIONING
 from nerf_edu.run.config import (
     RunConfig,
@@ -42,7 +42,10 @@ class AvatarConfig(RunConfig):
     Per-frame data (nearest-triangle tree, voxel band of side ``band_cell`` metres) is built on
     first use and kept within ``cache_mb`` megabytes; ``workers`` threads read frame files in
     the background; ``nearest`` picks the nearest-triangle index (``auto``: Warp on CUDA when
-    installed, else libigl). ``eval_frames``: test frames scored at each periodic evaluation
+    installed, else libigl). ``deformation`` maps the avatar's samples into the canonical space
+    (:data:`~nerf_edu.avatar.deform.DEFORMATIONS`): ``affine``, through the nearest triangle's
+    affine frame, or ``insta``, INSTA's blend of the similarity frames of the nearest triangle
+    and its neighbours. ``eval_frames``: test frames scored at each periodic evaluation
     (evenly spaced; 0 = all); the final evaluation scores them all. The options every run has
     (data — an INSTA folder, None for the built-in head —, model, field, steps, lr, seed,
     device, checkpoints) come from :class:`~nerf_edu.run.config.RunConfig`.
@@ -70,6 +73,7 @@ class AvatarConfig(RunConfig):
     occlusion: bool = True
     cache_mb: float = 1024.0
     nearest: str = "auto"
+    deformation: str = "affine"
 
     def __post_init__(self) -> None:
         for name in ("eval_frames", "workers"):
@@ -96,6 +100,9 @@ class AvatarConfig(RunConfig):
         if self.nearest not in ("auto", *BVH_BACKENDS):
             raise ValueError(f"nearest: must be 'auto' or one of {BVH_BACKENDS}, got "
                              f"{self.nearest!r}; use one of those")
+        if self.deformation not in DEFORMATIONS:
+            raise ValueError(f"deformation: must be one of {DEFORMATIONS}, got "
+                             f"{self.deformation!r}; use one of those")
         if self.scene_frames < self.n_scene_test + 3:
             raise ValueError(f"scene_frames: needs at least scene_test + 3 = "
                              f"{self.n_scene_test + 3} frames (train, val, test); raise it")

@@ -24,7 +24,13 @@ from torch import Tensor
 
 from nerf_edu.avatar.band import BandGrid, RaySamples, march_rays
 from nerf_edu.avatar.bvh import MeshBVH, make_bvh
-from nerf_edu.avatar.deform import INSTA_DISTANCE_THRESHOLD_M, triangle_frames
+from nerf_edu.avatar.deform import (
+    DEFORMATIONS,
+    INSTA_DISTANCE_THRESHOLD_M,
+    insta_frames,
+    triangle_adjacency,
+    triangle_frames,
+)
 from nerf_edu.avatar.insta import InstaFrames
 from nerf_edu.render.rays import pixel_rays
 
@@ -66,7 +72,9 @@ class FrameStore:
     within ``cache_mb`` megabytes, and counters of the work (:attr:`stats`).
 
     ``frames`` an :class:`~nerf_edu.avatar.insta.InstaFrames`; ``deform`` maps samples into the
-    canonical space (False: the static baseline keeps world points); ``threshold`` metres;
+    canonical space (False: the static baseline keeps world points) by ``deformation`` (one of
+    :data:`~nerf_edu.avatar.deform.DEFORMATIONS`: the nearest triangle's affine frame, or
+    INSTA's blend over it and its neighbours); ``threshold`` metres;
     ``n_samples`` per ray before the skip; ``cell`` the band's voxel size (metres);
     ``backend`` the nearest-triangle index (:func:`~nerf_edu.avatar.bvh.bvh_backend`).
     """
@@ -74,16 +82,23 @@ class FrameStore:
     def __init__(self, frames: InstaFrames, *, device: torch.device | str = "cpu",
                  deform: bool = True, threshold: float = INSTA_DISTANCE_THRESHOLD_M,
                  n_samples: int = 32, cell: float = 0.01, cache_mb: float = 1024.0,
-                 backend: str = "auto", occlusion: bool = True) -> None:
+                 backend: str = "auto", occlusion: bool = True,
+                 deformation: str = "affine") -> None:
+        if deformation not in DEFORMATIONS:
+            raise ValueError(f"FrameStore: 'deformation' must be one of {DEFORMATIONS}, got "
+                             f"{deformation!r}; use one of those")
         self.frames = frames
         self.device = torch.device(device)
         self.deform, self.threshold, self.n_samples = deform, float(threshold), int(n_samples)
         self.cell, self.backend, self.occlusion = float(cell), backend, bool(occlusion)
+        self.deformation = deformation
         self.cache_bytes = int(cache_mb * 2**20)
         self.triangles = torch.as_tensor(frames.triangles, dtype=torch.long, device=self.device)
-        self.canonical = (triangle_frames(torch.as_tensor(frames.canonical, dtype=torch.float64),
-                                          frames.triangles)
-                          if deform else None)
+        canonical = torch.as_tensor(frames.canonical, dtype=torch.float64)
+        frames_of = insta_frames if deformation == "insta" else triangle_frames
+        self.canonical = frames_of(canonical, frames.triangles) if deform else None
+        self.adjacency = (torch.from_numpy(triangle_adjacency(frames.triangles)).to(self.device)
+                          if deform and deformation == "insta" else None)
         if self.canonical is not None:
             self.canonical = type(self.canonical)(*(x.to(self.device) for x in self.canonical))
         self._cache: OrderedDict[int, FrameGeometry] = OrderedDict()
@@ -107,7 +122,7 @@ class FrameStore:
         mine = {"device": self.device, "deform": self.deform, "threshold": self.threshold,
                 "n_samples": self.n_samples, "cell": self.cell,
                 "cache_mb": self.cache_bytes / 2**20, "backend": self.backend,
-                "occlusion": self.occlusion}
+                "occlusion": self.occlusion, "deformation": self.deformation}
         if "device" in options:
             options["device"] = torch.device(options["device"])
         if all(mine[k] == v for k, v in options.items()):
@@ -170,7 +185,8 @@ class FrameStore:
         o, d = pixel_rays(self.intrinsics, c2w, xy.to(self.device))
         s = march_rays(o, d, geo.index, geo.grid, geo.vertices, self.triangles,
                        self.canonical, n_samples=self.n_samples, threshold=self.threshold,
-                       jitter=jitter, occlusion=self.occlusion)
+                       jitter=jitter, occlusion=self.occlusion, deformation=self.deformation,
+                       adjacency=self.adjacency)
         self.stats["march_seconds"] += time.perf_counter() - t0
         self.stats["rays"] += s.n_rays
         self.stats["samples"] += s.n_samples

@@ -120,7 +120,7 @@ def store_options(config: AvatarConfig, device: torch.device | str) -> dict:
     return dict(device=torch.device(device), deform=config.model == "avatar",
                 threshold=config.threshold, n_samples=config.n_samples, cell=config.band_cell,
                 backend=config.nearest, occlusion=config.occlusion,
-                cache_mb=float(config.cache_mb))
+                deformation=config.deformation, cache_mb=float(config.cache_mb))
 
 
 def open_splits(config: AvatarConfig) -> tuple[Path, InstaFrames, InstaFrames]:
