@@ -72,10 +72,11 @@ def write_obj(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarr
     """Write a triangle mesh as OBJ (``v`` lines with micrometre precision for metres, 1-based
     ``f`` lines)."""
     path = Path(path)
-    buf = io.StringIO()
-    np.savetxt(buf, np.asarray(vertices, dtype=np.float64), fmt="v %.7f %.7f %.7f")
-    np.savetxt(buf, np.asarray(triangles, dtype=np.int64) + 1, fmt="f %d %d %d")
-    path.write_text(buf.getvalue())
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(triangles, dtype=np.int64).reshape(-1, 3) + 1
+    # one %-format of the whole array: the same text as np.savetxt, a few times faster
+    path.write_text(("v %.7f %.7f %.7f\n" * len(v)) % tuple(v.ravel().tolist())
+                    + ("f %d %d %d\n" * len(f)) % tuple(f.ravel().tolist()))
     return path
 
 
@@ -189,10 +190,12 @@ def write_frame_files(
     vertices: np.ndarray,
     triangles: np.ndarray,
     expression: np.ndarray,
+    expression_header: str = "",
 ) -> dict:
     """Write one frame's files under ``root`` and return its ``frames[]`` entry (without
     ``transform_matrix``). ``rgba`` (H, W, 4) in [0, 1], ``depth`` (H, W) metres (0 = none),
-    ``seg`` (H, W) uint8 labels, ``vertices`` (V, 3) metres, ``expression`` (K,)."""
+    ``seg`` (H, W) uint8 labels, ``vertices`` (V, 3) metres, ``expression`` (K,);
+    ``expression_header``: a comment line above the coefficients (what they are)."""
     from PIL import Image
 
     root = Path(root)
@@ -208,7 +211,7 @@ def write_frame_files(
         root / "seg_mask" / f"{name}.png")
     write_obj(root / "meshes" / f"{name}.obj", vertices, triangles)
     np.savetxt(root / "flame" / "exp" / f"{name}.txt", np.asarray(expression, float)[None],
-               fmt="%.8f")
+               fmt="%.8f", header=expression_header)
     return {
         "file_path": f"images/{name}.png",
         "mesh_path": f"meshes/{name}.obj",
