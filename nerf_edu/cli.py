@@ -108,7 +108,8 @@ def _one_line_warnings() -> None:
 
 #: `nerf-edu train` options that only the avatar trainer has (their flags are defined in
 #: main(); which trainer takes which option is read from the config dataclasses below).
-_AVATAR_FLAGS = ("expression", "n_samples", "scene_frames", "eval_frames", "frames_per_step")
+_AVATAR_FLAGS = ("expression", "n_samples", "scene_frames", "eval_frames", "frames_per_step",
+                 "deformation")
 
 
 def _config_fields(trainer: str) -> set[str]:
@@ -183,6 +184,8 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
                         "--data or --scene); it applies to --model nerf|ngp|voxel, e.g. add "
                         "--scene shapes")
     options = {k: getattr(args, k) for k in avatar_options if getattr(args, k) is not None}
+    if "max_seconds" in options and "steps" not in options and not args.resume:
+        options["steps"] = 10**9  # the time budget decides
     if args.data is not None:
         options["data"] = args.data
     if args.allow_outside_paths:
@@ -295,6 +298,32 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise UserError(str(err)) from None
     print(f"wrote {len(paths)} images to {paths[0].parent if paths else args.out}")
     return 0
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from nerf_edu.track.pipeline import track_video
+
+    _one_line_warnings()
+    try:
+        result = track_video(args.video, args.out, size=args.size, ict=args.ict,
+                             focal=args.focal, test_frames=args.test_frames,
+                             max_missing=_count_or_fraction("--max-missing", args.max_missing),
+                             min_frames=args.min_frames)
+    except _user_errors() as err:
+        raise UserError(str(err)) from None
+    print(f"{result.root}: train on it with `nerf-edu train --data {result.root}`")
+    return 0
+
+
+def _count_or_fraction(flag: str, text: str) -> int | float:
+    """``10%`` or ``0.1`` (a fraction, float) or ``12`` (a count, int)."""
+    try:
+        if text.endswith("%"):
+            return float(text[:-1]) / 100
+        return float(text) if "." in text else int(text)
+    except ValueError:
+        raise UserError(f"{flag}: '{text}' is not a count or a fraction; use e.g. 10% or "
+                        "12") from None
 
 
 #: Head sequences in INSTA's layout (nerf_edu.avatar), beside the transforms.json scenes.
@@ -520,6 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
                               "spaced (0 = all; the final evaluation scores all)")
     p_train.add_argument("--frames-per-step", dest="frames_per_step", type=_whole,
                          help="avatar: random training frames each step draws its rays from")
+    p_train.add_argument("--deformation", choices=("affine", "insta"),
+                         help="avatar: the map into the canonical space, through the nearest "
+                              "triangle's affine frame or INSTA's blend of its neighbours' "
+                              "similarity frames")
     p_train.set_defaults(func=_cmd_train)
 
     for name, func, text in (("eval", _cmd_eval, "metrics of a run on held-out views"),
@@ -534,6 +567,33 @@ def build_parser() -> argparse.ArgumentParser:
                            help="avatar runs: drive the avatar with the tracked meshes and "
                                 "expressions of this INSTA folder")
         p.set_defaults(func=func)
+
+    p_track = sub.add_parser(
+        "track", help="track a face in a video and write an INSTA folder for the avatar",
+        description="Finds the face in every frame (mediapipe), crops one steady square around "
+                    "the head, fits the ICT face model (focal length, pose per frame, one "
+                    "identity, expressions per frame), mattes the head and writes an INSTA "
+                    "folder that `nerf-edu train --data DIR` trains on.")
+    p_track.add_argument("video", metavar="VIDEO", help="a video file or a folder of frames")
+    p_track.add_argument("--out", metavar="DIR", required=True,
+                         help="the INSTA folder to write (must not exist or be empty)")
+    p_track.add_argument("--size", type=_whole, default=512,
+                         help="output pixels per side (512; 256 for training on a CPU)")
+    p_track.add_argument("--ict", metavar="PATH",
+                         help="the ICT face model: ICT-FaceKit's FaceXModel folder or a packed "
+                              "ict_face_full.npz (default $NERF_EDU_ICT, else "
+                              "../shared/data/ict_face/ict_face_full.npz)")
+    p_track.add_argument("--focal", type=_real,
+                         help="the camera's focal length in pixels of the video (default: "
+                              "estimated)")
+    p_track.add_argument("--test-frames", default="15%",
+                         help="the last frames held out for testing: a share (15%%) or a count")
+    p_track.add_argument("--max-missing", default="10%",
+                         help="frames without a face that may be skipped: a share (10%%) or a "
+                              "count; more is an error")
+    p_track.add_argument("--min-frames", type=_whole, default=10,
+                         help="fewest frames with a face (10)")
+    p_track.set_defaults(func=_cmd_track)
 
     p_scene = sub.add_parser("scene", help="list or write the built-in scenes")
     p_scene.add_argument("action", choices=("list", "make"))

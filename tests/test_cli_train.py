@@ -120,7 +120,8 @@ def test_train_options_are_config_fields_and_trainers_are_read_from_them():
     assert set(cli._options_of("nerf")) == options & nerf
     assert set(cli._options_of("avatar")) == options & avatar
     assert {"expression", "frames_per_step"} <= set(cli._options_of("avatar")) - nerf
-    assert {"max_seconds", "batch_samples"} <= set(cli._options_of("nerf")) - avatar
+    assert {"batch_samples"} <= set(cli._options_of("nerf")) - avatar
+    assert "max_seconds" in set(cli._options_of("nerf")) & set(cli._options_of("avatar"))
 
 
 def test_train_command_parses_back_to_its_options():

@@ -23,7 +23,7 @@ AVATAR_MODELS = ("avatar", "static")
 #: Options that may change when a run is resumed: bookkeeping, the optimisation's batch and
 #: learning rate (what a NaN or out-of-memory stop asks to lower), and how per-frame data is
 #: kept; not the model or what a step samples.
-RESUMABLE = {"steps", "device", "eval_every", "eval_frames", "checkpoint_every",
+RESUMABLE = {"steps", "max_seconds", "device", "eval_every", "eval_frames", "checkpoint_every",
              "keep_checkpoints", "workers", "lr", "batch_rays", "cache_mb", "nearest"}
 
 

@@ -21,6 +21,7 @@ from nerf_edu.avatar.train import (
     load_avatar_data,
     render_frame,
     train_avatar,
+    trivial_baselines,
 )
 from nerf_edu.instrument import progress, record
 from nerf_edu.run.device import resolve_device
@@ -156,9 +157,15 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
                                                 show_progress=show_progress)
     final = result.final
     if final:
-        log(f"{run}: step {final['step']}, test PSNR {final['psnr']:.2f} dB, SSIM "
-            f"{final['ssim']:.3f} over {final['frames']} test frames, "
-            f"{result.train_seconds:.1f} s of training, first step after "
+        # what the avatar must beat, in the final record: images that need no model
+        final.update(trivial_baselines(result.data.train, result.data.test))
+        write_metrics(run, AvatarTraining.report_name, result.history)
+        log(f"{run}: step {final['step']}, test PSNR {final['psnr']:.2f} dB ({final['psnr_mask']:.2f}"
+            f" dB inside the matte), SSIM {final['ssim']:.3f} over {final['frames']} test "
+            f"frames, {result.train_seconds:.1f} s of training, first step after "
             f"{result.first_step_seconds:.1f} s ({final['dropped_fraction']:.1%} of samples "
             f"skipped: far from the mesh or hidden behind it); renders in {paths[-1].parent}")
+        log(f"{run}: without a model, the last training frame scores "
+            f"{final['baseline_last_psnr']:.2f} dB, the mean training frame "
+            f"{final['baseline_mean_psnr']:.2f} dB on the same test frames")
     return result

@@ -50,7 +50,7 @@ from nerf_edu.data.errors import DatasetError
 from nerf_edu.instrument import Stopwatch, progress, record
 from nerf_edu.run.device import resolve_device
 from nerf_edu.run.loop import Step, StepRun
-from nerf_edu.run.metrics import psnr, ssim
+from nerf_edu.run.metrics import masked_psnr, psnr, ssim
 from nerf_edu.run.result import RunResult
 from nerf_edu.run.runs import (
     StepGuard,
@@ -71,12 +71,14 @@ __all__ = [
     "FrameRenders",
     "build_field",
     "evaluate_avatar",
+    "frame_mask",
     "frame_target",
     "learning_rate",
     "load_avatar_data",
     "render_frame",
     "side_by_side",
     "train_avatar",
+    "trivial_baselines",
 ]
 
 
@@ -221,21 +223,46 @@ def evaluate_avatar(field: AvatarField, store: FrameStore, frames: int | None = 
     indices = eval_indices(len(store), frames)
     was_training = field.training
     field.eval()
-    ps, ss, images = [], [], []
+    ps, pm, ss, images = [], [], [], []
     with Stopwatch() as sw:
         for j in progress(indices, desc=f"evaluating ({store.frames.split})",
                           disable=not show_progress or len(indices) < 2, leave=False):
             image, _ = render_frame(field, store, j)
             target = frame_target(store, j).to(image.device)
             ps.append(psnr(image, target))
+            pm.append(masked_psnr(image, target, frame_mask(store, j).to(image.device)))
             ss.append(ssim(image, target))
             if not images:
                 images.append(image.cpu())
             if on_frame is not None:
                 on_frame(j, image)
     field.train(was_training)
-    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "frames": len(indices),
-            "seconds": sw.seconds, "images": images, "indices": indices, "psnr_frames": ps}
+    return {"psnr": float(np.mean(ps)), "psnr_mask": float(np.nanmean(pm)) if pm else math.nan,
+            "ssim": float(np.mean(ss)), "frames": len(indices), "seconds": sw.seconds,
+            "images": images, "indices": indices, "psnr_frames": ps}
+
+
+def frame_mask(store: FrameStore, j: int) -> torch.Tensor:
+    """(H, W) bool: the pixels of frame ``j`` inside its matte (alpha above one half)."""
+    return torch.from_numpy(store.frames.frame(j).alpha > 127)
+
+
+def trivial_baselines(train: FrameStore, test: FrameStore) -> dict:
+    """What an avatar must beat: PSNR over every test frame (whole frame and inside its matte,
+    over white, as :func:`evaluate_avatar` scores) of two answers that need no model — the
+    **last** training frame shown for every test frame, and the **mean** training frame."""
+    last = frame_target(train, len(train) - 1)
+    mean = sum(frame_target(train, j) for j in range(len(train))) / len(train)
+    out = {}
+    for name, guess in (("last", last), ("mean", mean)):
+        whole, inside = [], []
+        for j in range(len(test)):
+            target = frame_target(test, j)
+            whole.append(psnr(guess, target))
+            inside.append(masked_psnr(guess, target, frame_mask(test, j)))
+        out[f"baseline_{name}_psnr"] = float(np.mean(whole))
+        out[f"baseline_{name}_psnr_mask"] = float(np.nanmean(inside))
+    return out
 
 
 def side_by_side(truth: torch.Tensor, pred: torch.Tensor, gain: float = 4.0) -> torch.Tensor:
@@ -346,10 +373,13 @@ class AvatarTraining(StepRun):
                                           betas=(0.9, 0.99), eps=1e-15,
                                           fused=device.type in ("cpu", "cuda"))
         self.generator = torch.Generator(device=device).manual_seed(config.seed)
-        self.step_count, self.train_seconds, self.history = 0, 0.0, []
+        # steps done; seconds of the steps; what max_seconds counts: steps and periodic
+        # evaluations
+        self.step_count, self.train_seconds, self.elapsed, self.history = 0, 0.0, 0.0, []
         if state is not None:
             restore(state, ckpt, {"field": self.field}, self.optimizer, self.generator)
             self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
+            self.elapsed = float(state.get("elapsed_seconds", self.train_seconds))
             self.history = read_metrics(self.run_dir, until_step=self.step_count)
         self.checkpoints = None if self.run_dir is None else self.run_dir / "checkpoints"
         self.guard = StepGuard(config.batch_rays, checkpoints=self.checkpoints,
@@ -382,19 +412,27 @@ class AvatarTraining(StepRun):
         # step, unless the loss or a gradient is not finite
         return batch.samples.n_kept, loss.item(), take_step(loss, self.optimizer)
 
+    @property
+    def finished(self) -> bool:
+        """The planned steps are done, or the time budget (``max_seconds``) is spent."""
+        c = self.config
+        return self.step_count >= c.steps or (c.max_seconds is not None
+                                              and self.elapsed >= c.max_seconds)
+
     def step(self) -> Step:
         """Take the next step, then, when due, evaluate and save a checkpoint."""
         config, step = self.config, self.step_count + 1
         self.first_step = self.first_step or time.perf_counter() - self.started
         with Stopwatch() as sw:
             for group in self.optimizer.param_groups:
-                group["lr"] = learning_rate(config, step)
+                group["lr"] = learning_rate(config, step, self.elapsed)
             # one step; out of memory: the guard halves the batch and tries again
             n_samples, loss, skipped = self.guard.run(step, self.batch_step)
         self.guard.skipped(step, skipped)  # NaN / inf: no update; several in a row: stop
         self.train.frames.check()  # a frame the background reader found broken
         self.step_count = step
         self.train_seconds += sw.seconds
+        self.elapsed += sw.seconds
         self.since["seconds"] += sw.seconds
         self.since["samples"] += n_samples
         last = self.finished
@@ -403,8 +441,13 @@ class AvatarTraining(StepRun):
         evaluation = None
         if step % config.eval_every == 0 or last:
             evaluation = self._evaluate(last, loss, n_samples)
+            if not last and self.finished:  # that evaluation spent the rest of max_seconds:
+                last = True  # the run ends here, with its evaluation of every test frame
+                self.train.frames.wait()
+                evaluation = self._evaluate(last, loss, n_samples)
         if self.run_dir is not None and (step % config.checkpoint_every == 0 or last):
-            self.save({"field": self.field}, self.optimizer, self.generator, self.train_seconds)
+            self.save({"field": self.field}, self.optimizer, self.generator, self.train_seconds,
+                      elapsed_seconds=self.elapsed)
         return Step(step, loss, self.guard.batch_rays, n_samples, sw.seconds, evaluation, last)
 
     def _evaluate(self, last: bool, loss: float, n_samples: int) -> dict:
@@ -415,11 +458,13 @@ class AvatarTraining(StepRun):
                    if last and self.run_dir is not None else None)
         ev = evaluate_avatar(self.field, test, frames=None if last else config.eval_frames,
                              show_progress=self.show_progress and last, on_frame=renders)
+        if not last:
+            self.elapsed += ev["seconds"]
         if renders is not None:
             self.renders = renders.close()
         stats = train.stats
         rec = record(config.method, seconds=self.train_seconds, psnr=ev["psnr"],
-                     ssim=ev["ssim"], step=self.step_count,
+                     psnr_mask=ev["psnr_mask"], ssim=ev["ssim"], step=self.step_count,
                      loss=loss if math.isfinite(loss) else None, split="test",
                      frames=ev["frames"], samples=n_samples,
                      samples_per_second=self.since["samples"] / max(self.since["seconds"],
@@ -427,7 +472,7 @@ class AvatarTraining(StepRun):
                      eval_seconds=ev["seconds"], batch_rays=self.guard.batch_rays,
                      skipped_steps=self.guard.skipped_steps,
                      dropped_fraction=1.0 - stats["kept"] / max(stats["samples"], 1),
-                     first_step_seconds=self.first_step,
+                     first_step_seconds=self.first_step, elapsed_seconds=self.elapsed,
                      geometry_seconds=stats["geometry_seconds"], frames_read=train.frames.n_read)
         self.history.append(rec)
         self.since.update(samples=0, seconds=0.0)

@@ -127,7 +127,10 @@ class RunConfig(JsonConfig):
     the trainer builds; field: JSON merged into that model's field config; steps, batch_rays,
     lr → lr_final (:mod:`nerf_edu.run.schedule`), seed (every random draw), device
     (``auto | cpu | cuda[:N]``); eval_every, checkpoint_every and keep_checkpoints: how often
-    the run is measured and saved, and how many checkpoints it keeps.
+    the run is measured and saved, and how many checkpoints it keeps; max_seconds: stop
+    training at this many seconds (training steps and periodic evaluations), evaluate and save
+    (None: no time limit) — the learning-rate schedule then follows the elapsed fraction of the
+    time (:mod:`nerf_edu.run.schedule`).
     """
 
     data: str | None = None
@@ -143,6 +146,7 @@ class RunConfig(JsonConfig):
     eval_every: int = 100
     checkpoint_every: int = 100
     keep_checkpoints: int = 2
+    max_seconds: float | None = None
 
     def check_run_options(self) -> None:
         """Raise one ValueError naming the first shared option with an unusable value."""
@@ -159,3 +163,9 @@ class RunConfig(JsonConfig):
             raise ValueError(f"allow_outside_paths: must be true or false, got "
                              f"{self.allow_outside_paths!r}; use one of those")
         check_device(self.device)
+        if self.max_seconds is not None and (
+            isinstance(self.max_seconds, bool) or not isinstance(self.max_seconds, (int, float))
+            or not (math.isfinite(self.max_seconds) and self.max_seconds > 0)
+        ):
+            raise ValueError(f"max_seconds: must be a positive number of seconds (or null for "
+                             f"no limit), got {self.max_seconds!r}; use e.g. 600")

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["mse_to_psnr", "psnr", "ssim"]
+__all__ = ["masked_psnr", "mse_to_psnr", "psnr", "ssim"]
 
 
 def mse_to_psnr(mse: float) -> float:
@@ -34,6 +34,22 @@ def psnr(image: torch.Tensor, target: torch.Tensor) -> float:
         raise ValueError(f"psnr: shapes differ, {tuple(image.shape)} vs {tuple(target.shape)}")
     mse = torch.mean((image.double() - target.double()) ** 2).item()
     return mse_to_psnr(mse)
+
+
+def masked_psnr(image: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> float:
+    """PSNR in dB over the pixels where ``mask`` (...) is true, of ``image`` against
+    ``target`` (..., 3) in [0, 1] (nan when the mask is empty).
+
+    >>> img, ref = torch.zeros(2, 2, 3), torch.zeros(2, 2, 3)
+    >>> ref[0, 0] = 0.1
+    >>> round(masked_psnr(img, ref, torch.tensor([[True, False], [False, False]])), 6)
+    20.0
+    """
+    m = mask.to(torch.bool)
+    if not bool(m.any()):
+        return math.nan
+    diff = (image.double() - target.double())[m]
+    return mse_to_psnr(torch.mean(diff**2).item())
 
 
 def ssim(image: torch.Tensor, target: torch.Tensor) -> float:

@@ -102,12 +102,9 @@ class TrainConfig(RunConfig):
     # ray count — each step takes batch_samples / (samples per ray of the last step) rays, so
     # the batch grows as the occupancy grid prunes (instant-ngp's target batch size); None =
     # auto: 2^16 for ngp / voxel on a capture with aabb_scale > 1, else off; 0 = off (a fixed
-    # batch_rays, which is also the first step's batch). max_seconds: stop training at this
-    # many seconds (training and periodic evaluations), evaluate and save; the learning-rate
-    # schedule then follows the elapsed fraction of the time
+    # batch_rays, which is also the first step's batch). max_seconds (RunConfig): a time budget
     steps: int = 500
     batch_samples: int | None = None
-    max_seconds: float | None = None
     lr: float = 5e-3
     lr_final: float = 5e-4
     # evaluation, checkpoints, renders
@@ -143,12 +140,6 @@ class TrainConfig(RunConfig):
         ):
             raise ValueError(f"max_samples_per_ray: must be an integer >= 0 (0 = no cap, null "
                              f"= auto), got {self.max_samples_per_ray!r}; use e.g. 128")
-        if self.max_seconds is not None and (
-            isinstance(self.max_seconds, bool) or not isinstance(self.max_seconds, (int, float))
-            or not (math.isfinite(self.max_seconds) and self.max_seconds > 0)
-        ):
-            raise ValueError(f"max_seconds: must be a positive number of seconds (or null for "
-                             f"no limit), got {self.max_seconds!r}; use e.g. 600")
         check_scene_size("scene_size", self.scene_size)
         for name in ("n_fine", "n_frequencies", "sh_degree"):
             value = getattr(self, name)

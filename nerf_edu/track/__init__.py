@@ -1,0 +1,1 @@
+"""Tracking a face in a video (work in progress)."""
