@@ -59,6 +59,7 @@ import numpy as np
 from nerf_edu.avatar.ict import ICTModel
 
 __all__ = ["FitConfig", "FitResult", "LandmarkModel", "box_qp_sequence", "fit_sequence",
+           "projection_jacobian", "skew",
            "gauss_newton_step", "initial_poses", "objective", "project", "shape_step",
            "so3_exp", "so3_log"]
 
@@ -68,7 +69,7 @@ __all__ = ["FitConfig", "FitResult", "LandmarkModel", "box_qp_sequence", "fit_se
 # --------------------------------------------------------------------------------------------
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
     """(..., 3, 3) cross-product matrices :math:`[\\mathbf v]_\\times` of (..., 3) vectors."""
     z = np.zeros(v.shape[:-1])
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
@@ -85,7 +86,7 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     """
     w = np.asarray(w, dtype=np.float64)
     theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew(w)
+    K = skew(w)
     small = theta < 1e-8
     a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
     b = np.where(small, 0.5, (1 - np.cos(theta)) / np.where(small, 1.0, theta**2))
@@ -119,7 +120,7 @@ def project(X: np.ndarray, focal: float, centre: np.ndarray) -> np.ndarray:
     return focal * X[..., :2] / X[..., 2:3] + centre
 
 
-def _projection_jacobian(X: np.ndarray, focal: float) -> np.ndarray:
+def projection_jacobian(X: np.ndarray, focal: float) -> np.ndarray:
     """(..., 2, 3): the derivative of :func:`project` at ``X``."""
     inv = 1.0 / X[..., 2]
     z = np.zeros_like(inv)
@@ -281,7 +282,8 @@ def initial_poses(x: np.ndarray, u: np.ndarray, focal: float, centre: np.ndarray
 
 def gauss_newton_step(model: LandmarkModel, u, w, state: dict, cfg: FitConfig, *,
                       shape: bool = True, estimate_focal: bool, focal_prior: float | None,
-                      damping: float = 1e-4, chunk: int = 64) -> tuple[dict, bool, float]:
+                      damping: float = 1e-4, chunk: int = 64, extra=None
+                      ) -> tuple[dict, bool, float]:
     r"""One Gauss–Newton (Levenberg–Marquardt) step on everything at once: every frame's pose
     :math:`(\boldsymbol\omega_t, \boldsymbol\tau_t)` and expression :math:`\mathbf e_t`, the
     identity :math:`\boldsymbol\beta` and, when ``estimate_focal``, :math:`\log f`
@@ -299,8 +301,12 @@ def gauss_newton_step(model: LandmarkModel, u, w, state: dict, cfg: FitConfig, *
     out of :math:`[0, 1]` are held there (an active set); the others move and are clipped.
 
     ``state``: ``R`` (T, 3, 3), ``T`` (T, 3), ``focal``, ``identity`` (N,), ``expression``
-    (T, K). Returns ``(state, accepted, cost)``: the step is kept only if it lowers the
-    objective (else the damping grows, up to six times)."""
+    (T, K). ``extra``: another term of the objective on each frame's own unknowns — an object
+    with ``normal(state, shape) -> (H (T, m, m), g (T, m))`` (its Gauss–Newton normal
+    equations on the pose, and the expression when ``shape``; ``g`` the descent side) and
+    ``cost(state) -> float`` (:mod:`nerf_edu.track.refine`'s photometric term).
+    Returns ``(state, accepted, cost)``: the step is kept only if it
+    lowers the objective (else the damping grows, up to six times)."""
     R, T, focal = state["R"], state["T"], state["focal"]
     beta, e = state["identity"], state["expression"]
     n, K = e.shape
@@ -320,8 +326,8 @@ def gauss_newton_step(model: LandmarkModel, u, w, state: dict, cfg: FitConfig, *
         X = Rx + T[sl, None]
         pred = project(X, focal, centre := state["centre"])
         r = (u[sl] - pred).reshape(t, -1)
-        Jp = _projection_jacobian(X, focal)  # (t, L, 2, 3)
-        parts = [Jp @ -_skew(Rx), Jp]
+        Jp = projection_jacobian(X, focal)  # (t, L, 2, 3)
+        parts = [Jp @ -skew(Rx), Jp]
         border = []
         if shape:
             JpR = Jp @ R[sl, None]
@@ -360,12 +366,20 @@ def gauss_newton_step(model: LandmarkModel, u, w, state: dict, cfg: FitConfig, *
         H_zz[-1, -1] += 1 / cfg.focal_sigma**2
         if focal_prior is not None:
             g_z[-1] -= math.log(focal / focal_prior) / cfg.focal_sigma**2
+    if extra is not None:  # another term on each frame's pose and expression (photometric)
+        H_extra, g_extra = extra.normal(state, shape)
+        H_yy += H_extra
+        g_y += g_extra
     # active set: expressions at a bound that the step would push out of it stay there
     fixed = np.zeros((n, m), dtype=bool)
     if shape:
         fixed[:, 6:] = ((e <= 0.0) & (g_y[:, 6:] < 0)) | ((e >= 1.0) & (g_y[:, 6:] > 0))
     prior = focal_prior if estimate_focal else None
-    before = _cost(model, u, w, state, cfg, prior)
+
+    def total(st: dict) -> float:
+        return _cost(model, u, w, st, cfg, prior) + (extra.cost(st) if extra is not None else 0)
+
+    before = total(state)
     coupling = lam if n > 1 else np.zeros(m)
     for _ in range(6):
         A = H_yy + damping * np.einsum("tii->ti", H_yy)[..., None] * np.eye(m)
@@ -393,7 +407,7 @@ def gauss_newton_step(model: LandmarkModel, u, w, state: dict, cfg: FitConfig, *
         if estimate_focal:
             new["focal"] = focal * math.exp(float(np.clip(dz[-1], -0.5, 0.5)))
         if _in_front(model, new):
-            after = _cost(model, u, w, new, cfg, prior)
+            after = total(new)
             if after <= before:
                 return new, True, after
         damping = max(damping * 10, 1e-6)
@@ -498,7 +512,7 @@ def shape_step(model: LandmarkModel, u, w, R, T, focal, centre, identity, expres
         sl = slice(s, min(s + chunk, n))
         x = model.points(identity, expression[sl])
         X = np.einsum("tij,tlj->tli", R[sl], x) + T[sl, None]
-        Jp = _projection_jacobian(X, focal) @ R[sl, None]  # (t, L, 2, 3): J_π R
+        Jp = projection_jacobian(X, focal) @ R[sl, None]  # (t, L, 2, 3): J_π R
         A_b = (Jp @ model.identity).reshape(len(Jp), -1, N)  # (t, 2L, N)
         A_e = (Jp @ model.expression).reshape(len(Jp), -1, K)  # (t, 2L, K)
         r = (u[sl] - project(X, focal, centre)).reshape(len(Jp), -1)

@@ -50,7 +50,7 @@ OUTPUT_REGIONS = ("face", "head_neck", "eyeball_left", "eyeball_right")
 #: the built-in heads' names. The model's other expressions follow them in the file.
 AVATAR_EXPRESSIONS = EXPRESSION_NAMES
 #: Where hair may stand beyond the mesh and still be matted in, metres.
-HAIR_REACH_M = 0.03
+HAIR_REACH_M = 0.02
 #: The neck is cut this far below the chin (the model's landmark 8), metres: below it is torso,
 #: which the head model does not follow (it stays put while the head turns).
 NECK_CUT_M = 0.04
@@ -138,6 +138,8 @@ def track_video(
     max_missing: float | int = 0.1,
     min_frames: int = 10,
     fit=None,
+    refine=True,
+    hair_reach: float = HAIR_REACH_M,
     show_progress: bool = True,
     log=print,
 ) -> TrackResult:
@@ -146,7 +148,10 @@ def track_video(
     model (:func:`find_ict_model`); ``focal``: the camera's focal length in pixels of the
     original frames (None: estimated); ``test_frames``: :func:`parse_test_frames`;
     ``max_missing``: frames without a face that may be skipped (a count, or a fraction of
-    the frames); ``fit``: a :class:`~nerf_edu.track.fit.FitConfig` to start from."""
+    the frames); ``fit``: a :class:`~nerf_edu.track.fit.FitConfig` to start from; ``refine``:
+    the photometric refinement (:mod:`nerf_edu.track.refine`): True, a
+    :class:`~nerf_edu.track.refine.RefineConfig`, or False to leave the landmark fit as it
+    is; ``hair_reach``: how far (metres) beside the mesh's silhouette the matte keeps hair."""
     from nerf_edu.avatar.groundtruth import render_mesh
     from nerf_edu.avatar.ict import read_ict_model
     from nerf_edu.avatar.insta import frame_name, write_frame_files, write_obj, write_transforms
@@ -157,6 +162,7 @@ def track_video(
     from nerf_edu.track.fit import FitConfig, LandmarkModel, fit_sequence
     from nerf_edu.track.landmarks import track_landmarks
     from nerf_edu.track.matte import PersonSegmenter, head_matte, refine_matte
+    from nerf_edu.track.refine import RefineConfig
 
     out = Path(out)
     if isinstance(size, bool) or not isinstance(size, int) or not 32 <= size <= 4096:
@@ -198,18 +204,50 @@ def track_video(
     config = fit or FitConfig()
     config.focal = None if focal is None else focal * crop.scale
     config.focal_prior = config.focal_prior or _focal_prior(track, crop)
+    landmark_model = LandmarkModel.from_embedding(model, embedding)
     with Stopwatch() as sw:
-        result = fit_sequence(LandmarkModel.from_embedding(model, embedding), points, centre,
-                              config, progress=lambda it: progress(it, desc="fitting", **bar))
+        result = fit_sequence(landmark_model, points, centre, config,
+                              progress=lambda it: progress(it, desc="fitting", **bar))
     seconds["fit"] = sw.seconds
-    error = result.error
     log(f"fit: {len(track)} frames, focal {result.focal:.1f} px at {size} px, landmark "
-        f"reprojection error median {np.median(error):.2f} px, 90% {np.percentile(error, 90):.2f}"
-        f" px")
+        f"reprojection error median {np.median(result.error):.2f} px, 90% "
+        f"{np.percentile(result.error, 90):.2f} px")
 
-    # 4. write
+    # 4. the frames: crops and the person's matte, kept for the refinement and the writing
+    position = {int(f): k for k, f in enumerate(track.frames)}
+    images = np.zeros((len(track), size, size, 3), np.uint8)
+    persons = np.zeros((len(track), size, size), np.uint8)
+    segmenter = PersonSegmenter()
+    try:
+        with Stopwatch() as sw:
+            for index, rgb in progress(frames, total=len(frames), desc="matting", **bar):
+                k = position.get(index)
+                if k is None:
+                    continue
+                image, valid = crop.apply(rgb)
+                images[k] = image
+                persons[k] = np.round(refine_matte(segmenter(image), image) * valid * 255)
+        seconds["matte"] = sw.seconds
+    finally:
+        segmenter.close()
+
+    # 5. photometric refinement of poses and expressions
     used, triangles, triangle_ids = output_mesh(model)
     region_of = model.triangle_region[triangle_ids]
+    refine_history = []
+    if refine is not None and refine is not False:
+        with Stopwatch() as sw:
+            result, refine_history = _refine(model, landmark_model, result, points, images,
+                                             persons, used, triangles, region_of, config,
+                                             RefineConfig() if refine is True else refine,
+                                             progress=lambda it: progress(
+                                                 it, desc="refining (photometric)", **bar))
+        seconds["refine"] = sw.seconds
+        log(f"refined: texture residual {refine_history[-1]['residual']:.4f}, landmark error "
+            f"median {np.median(result.error):.2f} px")
+    error = result.error
+
+    # 6. write
     identity_shape = model.shape(result.identity)[used]
     deltas = model.expression_deltas[:, used].astype(np.float64)
     order = _expression_order(model.expression_names)
@@ -222,33 +260,28 @@ def track_video(
     c2w[:3, 3] = cam_centre
     intrinsics = Intrinsics(fx=result.focal, fy=result.focal, cx=float(centre[0]),
                             cy=float(centre[1]), w=size, h=size)
-    position = {int(f): k for k, f in enumerate(track.frames)}
     entries, stats = [], {"alpha": [], "removed": []}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    segmenter = PersonSegmenter()
     try:
         with Stopwatch() as sw:
             write_obj(tmp / "canonical.obj", identity_shape, triangles)
-            for index, rgb in progress(frames, total=len(frames), desc="writing frames", **bar):
-                k = position.get(index)
-                if k is None:
-                    continue
-                image, valid = crop.apply(rgb)
+            for k in progress(range(len(track)), desc="writing frames", **bar):
+                index = int(track.frames[k])
                 shape = identity_shape + np.tensordot(result.expression[k], deltas, axes=1)
                 camera = shape @ result.rotation[k].T + result.translation[k]
                 world = camera @ flip + cam_centre
                 view = render_mesh(world, triangles, np.ones_like(world), intrinsics, c2w,
                                    supersample=1)
-                person = refine_matte(segmenter(image), image) * valid
+                person = persons[k].astype(np.float32) / 255
                 depth = float(np.median(camera[:, 2]))
                 alpha, removed = head_matte(person, view.alpha > 0.5,
-                                            reach=HAIR_REACH_M * result.focal / depth)
+                                            reach=hair_reach * result.focal / depth)
                 labels = np.where(view.triangle >= 0,
                                   region_of[np.maximum(view.triangle, 0)] + 1, 0)
                 labels = np.where((labels == 0) & (alpha > 0.5), 250, labels)
                 labels = np.where(removed > 0.5, 255, labels).astype(np.uint8)
-                rgba = np.concatenate([image / 255.0, alpha[..., None]], -1)
+                rgba = np.concatenate([images[k] / 255.0, alpha[..., None]], -1)
                 entries.append(write_frame_files(
                     tmp, index, rgba=rgba, depth=view.depth, seg=labels, vertices=world,
                     triangles=triangles, expression=result.expression[k][order],
@@ -259,7 +292,7 @@ def track_video(
                              n_test=n_test, n_val=min(5, n_test))
         seconds["write"] = sw.seconds
         info = _report(frames, track, crop, result, size, n_test, names, stats, seconds,
-                       model_path, embedding, frame_name)
+                       model_path, embedding, frame_name, refine_history)
         (tmp / "track.json").write_text(json.dumps(info, indent=1))
         _plot(info, tmp / "track.png")
         if out.exists():
@@ -268,8 +301,6 @@ def track_video(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        segmenter.close()
     for note in track.notes:
         log(f"note: {note}")
     log(f"{out}: {len(entries)} frames ({len(entries) - n_test} train, {n_test} test), "
@@ -302,8 +333,53 @@ def _focal_prior(track, crop) -> float:
     return 0.5 * track.width / math.tan(math.radians(25.0)) * crop.scale
 
 
+def _refine(model, landmark_model, result, points, images, persons, used, triangles,
+            region_of, config, cfg, progress):
+    """The photometric refinement (:func:`~nerf_edu.track.refine.refine_poses`) of the fit
+    ``result`` on the frames ``images`` / ``persons`` (uint8), at most ``cfg.max_size`` px: the
+    surface points are vertices of the written mesh on the face and the head (not the
+    eyeballs, whose gaze the expressions do not hold). Returns the refined result (its
+    residual recomputed) and the refinement's records."""
+    import cv2
+
+    from nerf_edu.avatar.groundtruth import vertex_normals
+    from nerf_edu.track.fit import FitResult, project
+    from nerf_edu.track.refine import refine_poses, surface_model, surface_points
+
+    size = images.shape[1]
+    work = min(size, cfg.max_size)
+    s = work / size
+    if s < 1:
+        images = np.stack([cv2.resize(im, (work, work), interpolation=cv2.INTER_AREA)
+                           for im in images])
+        persons = np.stack([cv2.resize(p, (work, work), interpolation=cv2.INTER_AREA)
+                            for p in persons])
+    identity_shape = model.shape(result.identity)[used]
+    names = model.region_names
+    vertex_region = np.full(len(used), -1)
+    for k in range(3):
+        vertex_region[triangles[:, k]] = region_of
+    keep = np.isin(vertex_region, [names.index(r) for r in ("face", "head_neck")])
+    local = surface_points(identity_shape, triangles, keep)
+    surface = surface_model(model, used[local])
+    normals = vertex_normals(identity_shape, triangles)[local]
+    state = {"R": result.rotation, "T": result.translation, "focal": result.focal * s,
+             "identity": result.identity, "expression": result.expression,
+             "centre": result.centre * s}
+    weights = np.broadcast_to(landmark_model.weights, points.shape[:2]).copy()
+    state, history = refine_poses(images.astype(np.float32) / 255,
+                                  persons.astype(np.float32) / 255, landmark_model,
+                                  points * s, weights, state, surface, normals, config, cfg,
+                                  progress=progress)
+    x = landmark_model.points(state["identity"], state["expression"])
+    X = np.einsum("tij,tlj->tli", state["R"], x) + state["T"][:, None]
+    residual = points - project(X, result.focal, result.centre)
+    return FitResult(result.focal, result.centre, state["R"], state["T"], state["identity"],
+                     state["expression"], residual, result.history), history
+
+
 def _report(frames, track, crop, result, size, n_test, names, stats, seconds, model_path,
-            embedding, frame_name) -> dict:
+            embedding, frame_name, refine_history=()) -> dict:
     err = result.error
     per_frame = np.median(err, axis=1)
     return {
@@ -330,7 +406,8 @@ def _report(frames, track, crop, result, size, n_test, names, stats, seconds, mo
                   "torso_fraction_of_person": float(np.mean(stats["removed"]))},
         "seg_labels": {"0": "background", "1..": "mesh region + 1 (face, head_neck, eyeballs)",
                        "250": "matted in, off the mesh (hair)", "255": "removed as torso"},
-        "fit_history": result.history, "seconds": seconds, "notes": track.notes,
+        "fit_history": result.history, "refine_history": list(refine_history),
+        "seconds": seconds, "notes": track.notes,
     }
 
 
