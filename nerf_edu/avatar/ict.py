@@ -183,8 +183,8 @@ def _model(path, vertices, triangles, region, region_names, expression_names, ex
     region_names = tuple(str(n) for n in region_names)
     if triangles.ndim != 2 or triangles.shape[1] != 3 or triangles.min() < 0 or \
             triangles.max() >= len(vertices):
-        raise DatasetError(f"{path}: triangles: expected (F, 3) vertex ids in 0..{len(vertices) - 1}"
-                           f"; rewrite the model")
+        raise DatasetError(f"{path}: triangles: expected (F, 3) vertex ids in "
+                           f"0..{len(vertices) - 1}; rewrite the model")
     if region.shape != (len(triangles),) or region.min() < 0 or region.max() >= len(region_names):
         raise DatasetError(f"{path}: triangle_region: expected one region id per triangle in "
                            f"0..{len(region_names) - 1}; rewrite the model")
@@ -270,13 +270,23 @@ def _facex_regions(neutral_file: Path) -> np.ndarray:
 
 
 def load_ict_model(path: str | os.PathLike, *, regions=DEFAULT_REGIONS,
-                   seed: int = 0) -> HeadModel:
+                   seed: int = 0, identity=None) -> HeadModel:
     """The ICT face model at ``path`` (an archive or the FaceXModel folder,
-    :func:`read_ict_model`) at its mean identity, as a renderable
-    :class:`~nerf_edu.avatar.head.HeadModel` of ``regions``; metres."""
+    :func:`read_ict_model`) as a renderable :class:`~nerf_edu.avatar.head.HeadModel` of
+    ``regions``, metres: at its mean identity, or at ``identity`` (weights of its identity
+    components, unit variance; fewer than it has: the rest are zero)."""
     model = read_ict_model(path)
     used, triangles, triangle_ids = model.submesh(regions)
-    vertices = model.vertices[used]
+    if identity is not None:
+        beta = np.zeros(model.n_identities)
+        given = np.asarray(identity, dtype=np.float64).reshape(-1)
+        if len(given) > model.n_identities:
+            raise ValueError(f"load_ict_model: {len(given)} identity weights, the model has "
+                             f"{model.n_identities} identity shapes; give at most that many")
+        beta[: len(given)] = given
+        vertices = model.shape(beta)[used]
+    else:
+        vertices = model.vertices[used]
     deltas = model.expression_deltas[:, used].astype(np.float64)
     keep_ids = [model.region_names.index(r) for r in regions]
     region_local = np.array([keep_ids.index(r) for r in model.triangle_region[triangle_ids]],
@@ -417,14 +427,16 @@ def make_ict_scene(
     seed: int = 0,
     supersample: int = 2,
     light_frame: str = "head",
+    identity=None,
     show_progress: bool = True,
 ) -> Path:
     """The ICT head on a smooth random sequence, written in INSTA's layout to ``out_dir``
-    (same driver and camera rules as :func:`nerf_edu.avatar.scene.make_head_scene`)."""
+    (same driver and camera rules as :func:`nerf_edu.avatar.scene.make_head_scene`);
+    ``identity``: weights of the model's identity shapes (None: its mean head)."""
     from nerf_edu.avatar.scene import write_sequence
     from nerf_edu.avatar.sequence import random_sequence
 
-    model = load_ict_model(ict_npz_path, seed=seed)
+    model = load_ict_model(ict_npz_path, seed=seed, identity=identity)
     motion = random_sequence(n_frames, model.n_expressions, seed=seed)
     return write_sequence(out_dir, model, motion, size=size, n_test=n_test, n_val=n_val,
                           supersample=supersample, light_frame=light_frame,

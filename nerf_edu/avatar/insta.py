@@ -28,7 +28,6 @@ leading out): every path a frame lists is refused unless ``load_insta(..., allow
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
