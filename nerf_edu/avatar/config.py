@@ -16,7 +16,14 @@ from nerf_edu.run.config import (
 )
 from nerf_edu.run.result import RunError
 
-__all__ = ["AVATAR_MODELS", "RESUMABLE", "AvatarConfig", "AvatarError"]
+__all__ = ["AVATAR_MODELS", "DATA_SECONDS", "RESUMABLE", "AvatarConfig", "AvatarError"]
+
+#: The time budget of ``nerf-edu train --data DIR`` (a capture of the user's own) when neither
+#: ``--steps`` nor ``--max-seconds`` is given: eight minutes of steps and periodic evaluations,
+#: then the evaluation of every test frame. A fixed step count is tuned to one scene; how many
+#: steps a capture needs depends on its frames, its size and the machine, the minutes a user
+#: can wait do not.
+DATA_SECONDS = 480.0
 
 #: ``avatar``: INSTA's deformed field; ``static``: a NeRF on world points, no expression.
 AVATAR_MODELS = ("avatar", "static")
@@ -71,7 +78,7 @@ class AvatarConfig(RunConfig):
     workers: int = 1
     band_cell: float = 0.01
     occlusion: bool = True
-    cache_mb: float = 1024.0
+    cache_mb: float = 4096.0
     nearest: str = "auto"
     deformation: str = "affine"
 

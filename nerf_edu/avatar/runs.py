@@ -9,7 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from nerf_edu.avatar.config import AVATAR_MODELS, RESUMABLE, AvatarConfig, AvatarError
+from nerf_edu.avatar.config import (
+    AVATAR_MODELS,
+    DATA_SECONDS,
+    RESUMABLE,
+    AvatarConfig,
+    AvatarError,
+)
 from nerf_edu.avatar.frames import FrameStore
 from nerf_edu.avatar.insta import InstaFrames, open_insta
 from nerf_edu.avatar.train import (
@@ -20,6 +26,7 @@ from nerf_edu.avatar.train import (
     evaluate_avatar,
     load_avatar_data,
     render_frame,
+    store_options,
     train_avatar,
     trivial_baselines,
 )
@@ -76,9 +83,8 @@ def render_avatar_run(run_dir: str | Path, *, reenact: str | Path | None = None,
         store, name = data.test, "test"
     else:
         frames = _reenact_frames(Path(reenact), data.train.frames)
-        store = FrameStore(frames, device=data.test.device, deform=config.model == "avatar",
-                           threshold=config.threshold, n_samples=config.n_samples,
-                           cell=config.band_cell, backend=config.nearest, cache_mb=256.0)
+        store = FrameStore(frames, **{**store_options(config, data.test.device),
+                                      "cache_mb": 256.0})
         name = "reenact"
     folder = Path(out) if out is not None else run_dir / "renders" / name
     renders = FrameRenders(folder, name, store)
@@ -150,6 +156,9 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
     base = {}
     if resume and (run / "config.json").is_file():
         base = read_run_config(AvatarConfig, run, AvatarError).to_dict()
+    if options.get("data") is not None and not resume and \
+            not {"steps", "max_seconds"} & set(options):
+        options.update(max_seconds=DATA_SECONDS, steps=10**9)  # a capture: the time decides
     config = AvatarConfig.from_dict({**base, **options})
     log(f"AvatarConfig({', '.join(f'{k}={v!r}' for k, v in config.to_dict().items())})")
     result = train_avatar(config, out=run, resume=resume, log=log, show_progress=show_progress)
@@ -160,9 +169,10 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
         # what the avatar must beat, in the final record: images that need no model
         final.update(trivial_baselines(result.data.train, result.data.test))
         write_metrics(run, AvatarTraining.report_name, result.history)
-        log(f"{run}: step {final['step']}, test PSNR {final['psnr']:.2f} dB ({final['psnr_mask']:.2f}"
-            f" dB inside the matte), SSIM {final['ssim']:.3f} over {final['frames']} test "
-            f"frames, {result.train_seconds:.1f} s of training, first step after "
+        log(f"{run}: step {final['step']}, test PSNR {final['psnr']:.2f} dB "
+            f"({final['psnr_mask']:.2f} dB inside the matte), SSIM {final['ssim']:.3f} over "
+            f"{final['frames']} test frames, {result.train_seconds:.1f} s of training, first "
+            f"step after "
             f"{result.first_step_seconds:.1f} s ({final['dropped_fraction']:.1%} of samples "
             f"skipped: far from the mesh or hidden behind it); renders in {paths[-1].parent}")
         log(f"{run}: without a model, the last training frame scores "

@@ -77,6 +77,7 @@ __all__ = [
     "load_avatar_data",
     "render_frame",
     "side_by_side",
+    "store_options",
     "train_avatar",
     "trivial_baselines",
 ]
