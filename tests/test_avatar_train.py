@@ -210,3 +210,31 @@ def test_variants_share_the_frames_but_march_as_their_model(trained):
     again = train_avatar(AvatarConfig(**SMALL, steps=2, eval_every=2), data=trained.data,
                          show_progress=False)
     assert again.data.train is trained.data.train  # same config: the very same stores
+
+
+def test_a_capture_trains_for_a_time_budget_unless_told_otherwise(monkeypatch, tmp_path):
+    """`nerf-edu train --data DIR` without --steps or --max-seconds trains for DATA_SECONDS
+    (the learning rate decays over that time), not for a step count; either option, or the
+    built-in scene, keeps the step count."""
+    from nerf_edu.avatar import runs
+    from nerf_edu.avatar.config import DATA_SECONDS
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_train(config, **_):
+        seen.append(config)
+        raise Stop
+
+    monkeypatch.setattr(runs, "train_avatar", fake_train)
+    for options in ({"data": str(tmp_path)}, {"data": str(tmp_path), "steps": 50},
+                    {"data": str(tmp_path), "max_seconds": 9.0}, {}):
+        with pytest.raises(Stop):
+            runs.main_job(options, out=tmp_path / "run", log=lambda *_: None)
+    budget, steps, seconds, builtin = seen
+    assert budget.max_seconds == DATA_SECONDS and budget.steps >= 10**6
+    assert steps.steps == 50 and steps.max_seconds is None
+    assert seconds.max_seconds == 9.0
+    assert builtin.max_seconds is None and builtin.steps == AvatarConfig().steps
