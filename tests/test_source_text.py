@@ -54,8 +54,8 @@ def _imports(path):
 
 def test_imports_follow_the_architecture():
     """book/architecture.md: the config never builds a model (no config -> models cycle), the
-    avatar trainer stands on the run machinery, not on the NeRF trainer, and no private name
-    crosses a package boundary."""
+    avatar trainer stands on the run machinery, not on the NeRF trainer, no trainer imports
+    the tracker (nor the tracker a trainer), and no private name crosses a package boundary."""
     config = dict(_imports(ROOT / "train" / "config.py"))
     assert "nerf_edu.train.models" not in config
     for path in (ROOT / "avatar").glob("*.py"):  # the avatar stands on the run layer only
@@ -63,6 +63,16 @@ def test_imports_follow_the_architecture():
         assert not [m for m in modules if m.startswith("nerf_edu.train")], path.name
         assert not any(n in ("train", "trainer") for m, names in modules.items()
                        if m == "nerf_edu" for n in names), path.name
+    for path in ROOT.rglob("*.py"):  # the tracker writes INSTA folders; training reads them,
+        part = path.relative_to(ROOT).parts[0]  # whoever wrote them: only the CLI, the
+        if part in ("track", "cli.py", "bench"):  # benchmarks and the tracker itself use it
+            continue
+        assert not [m for m in dict(_imports(path)) if m.startswith("nerf_edu.track")], \
+            path.relative_to(ROOT)
+    for path in (ROOT / "track").glob("*.py"):  # the tracker stands on the avatar's writer
+        modules = dict(_imports(path))  # and model, never on a trainer
+        assert not [m for m in modules if m.startswith(("nerf_edu.train", "nerf_edu.run",
+                                                          "nerf_edu.avatar.train"))], path.name
     for path in (ROOT / "run").glob("*.py"):  # the run layer knows no model and no trainer
         modules = dict(_imports(path))
         assert not [m for m in modules if m.startswith(("nerf_edu.train", "nerf_edu.avatar",

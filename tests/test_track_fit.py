@@ -16,10 +16,10 @@ from nerf_edu.track.fit import (
     _band_solve,
     box_qp_sequence,
     fit_sequence,
-    project,
     so3_exp,
     so3_log,
 )
+from nerf_edu.track.truth import synthetic_landmark_model, synthetic_landmarks
 
 #: Priors that all but vanish: on exact landmarks the fit must then find the head itself.
 WEAK = dict(identity_prior=1e-3, expression_prior=1e-3, expression_smoothness=0.0,
@@ -99,38 +99,12 @@ def test_band_solve_is_the_dense_solve():
 # --------------------------------------------------------------------------------------------
 
 
-def synthetic_model(seed: int = 0, n_landmarks: int = 120, n_identities: int = 12,
-                    n_expressions: int = 8) -> LandmarkModel:
-    """A morphable point set the size of a face (metres): landmarks on the front of an
-    ellipsoid, smooth random identity and expression shapes."""
-    rng = np.random.default_rng(seed)
-    theta = rng.uniform(-1.2, 1.2, n_landmarks)
-    phi = rng.uniform(-1.0, 1.0, n_landmarks)
-    mean = np.stack([0.075 * np.sin(theta) * np.cos(phi), 0.10 * np.sin(phi),
-                     0.09 * np.cos(theta) * np.cos(phi)], -1)
-
-    def shapes(k, scale):
-        freq = rng.normal(size=(k, 3, 3)) * 20.0
-        amp = rng.normal(size=(k, 3)) * scale
-        return np.einsum("kc,lk->lck", amp, np.cos(np.einsum("lj,kcj->lk", mean, freq)))
-
-    return LandmarkModel(mean, shapes(n_identities, 0.004), shapes(n_expressions, 0.006),
-                         np.ones(n_landmarks))
+def synthetic_model(seed: int = 0) -> LandmarkModel:
+    return synthetic_landmark_model(seed)
 
 
-def synthetic_sequence(model: LandmarkModel, n: int, focal: float, seed: int = 1,
-                       identity_scale: float = 1.0):
-    from nerf_edu.avatar.sequence import random_sequence
-
-    rng = np.random.default_rng(seed)
-    beta = rng.normal(0.0, identity_scale, model.identity.shape[-1])
-    seq = random_sequence(n, model.expression.shape[-1], seed=seed)
-    R = so3_exp(seq.rotations) @ np.diag([1.0, -1.0, -1.0])  # facing the camera
-    T = np.array([0.0, 0.0, 0.6]) + seq.translations
-    centre = np.array([128.0, 128.0])
-    u = project(np.einsum("tij,tlj->tli", R, model.points(beta, seq.expressions))
-                + T[:, None], focal, centre)
-    return u, centre, {"R": R, "T": T, "identity": beta, "expression": seq.expressions}
+def synthetic_sequence(model, n, focal, seed=1, identity_scale=1.0):
+    return synthetic_landmarks(model, n, focal, seed=seed, identity_scale=identity_scale)
 
 
 def pose_errors(fit, truth) -> tuple[float, float]:

@@ -182,7 +182,11 @@ class LandmarkModel:
 class FitConfig:
     """The weights of the objective (see the module docstring), in pixels² at the fitted
     image size, and the iteration counts. ``focal``: None estimates it (prior ``focal_prior``
-    px with ``focal_sigma`` in log units), a number fixes it."""
+    px with ``focal_sigma`` in log units), a number fixes it. ``joint``: each iteration is one
+    Gauss–Newton step on everything (:func:`gauss_newton_step`); False alternates the two easy
+    halves instead — a step on the poses alone, then :func:`shape_step` — which is simpler
+    and converges far more slowly (the pose and the shape trade off: a head turned a little
+    and a face a little wider project alike)."""
 
     identity_prior: float = 200.0
     expression_prior: float = 2.0
@@ -196,6 +200,7 @@ class FitConfig:
     rounds: int = 4
     iterations: int = 8
     tol: float = 1e-4
+    joint: bool = True
     pose_iterations: int = 4
     shape_alternations: int = 4
     qp_sweeps: int = 40
@@ -550,7 +555,8 @@ def fit_sequence(model: LandmarkModel, points: np.ndarray, centre, cfg: FitConfi
     2. The shape for those poses: :func:`shape_step` (linear least squares).
     3. ``cfg.rounds`` rounds of at most ``cfg.iterations`` joint Gauss–Newton steps
        (:func:`gauss_newton_step`; a round ends early when a step gains less than ``cfg.tol``
-       of the cost), each followed by new Huber weights.
+       of the cost), each followed by new Huber weights. With ``cfg.joint`` False, each
+       iteration is instead a step on the poses, then :func:`shape_step`.
 
     The focal length is ``cfg.focal``, or estimated from ``cfg.focal_prior`` (default: a
     50° field of view across twice the principal point's x). ``progress`` wraps the rounds;
@@ -581,8 +587,17 @@ def fit_sequence(model: LandmarkModel, points: np.ndarray, centre, cfg: FitConfi
     for k in rounds:
         cost = _cost(model, u, w, state, cfg, prior)
         for _ in range(cfg.iterations):
-            state, ok, new_cost = gauss_newton_step(model, u, w, state, cfg,
-                                                    estimate_focal=estimate, focal_prior=prior)
+            if cfg.joint:
+                state, ok, new_cost = gauss_newton_step(model, u, w, state, cfg,
+                                                        estimate_focal=estimate,
+                                                        focal_prior=prior)
+            else:  # the halves in turn: poses (and focal length), then the shape
+                state, ok, _ = gauss_newton_step(model, u, w, state, cfg, shape=False,
+                                                 estimate_focal=estimate, focal_prior=prior)
+                state["identity"], state["expression"] = shape_step(
+                    model, u, w, state["R"], state["T"], state["focal"], centre,
+                    state["identity"], state["expression"], cfg)
+                new_cost, ok = _cost(model, u, w, state, cfg, prior), True
             steps += 1
             gain = cost - new_cost
             cost = new_cost

@@ -13,7 +13,9 @@ skipped (they lie far from the mesh). INSTA removes them with a face-parsing net
 the tracked mesh decides, since it is at hand: a pixel stays in the matte when it lies within
 ``reach`` of the mesh's silhouette (hair beyond the scalp, the ear's rim) **and** not below the
 lowest point of the silhouette in its column (or in a column within ``reach`` of it): what is
-beneath the neck's end is torso. Both conditions are feathered over a few pixels.
+beneath the neck's end is torso. Hair grows on the head, not beside the neck: below the chin
+the matte keeps only the mesh's own outline (the collar and the shoulders beside the neck
+go). All conditions are feathered over a few pixels.
 :func:`head_matte` returns the head's alpha and what it removed, so that the tracker can say
 how much of the person was torso.
 """
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PersonSegmenter", "head_matte", "refine_matte"]
+__all__ = ["PersonSegmenter", "SkinModel", "head_matte", "refine_matte"]
 
 
 class PersonSegmenter:
@@ -58,12 +60,42 @@ def refine_matte(mask: np.ndarray, rgb: np.ndarray, radius: int | None = None,
     return np.clip(out, 0.0, 1.0)
 
 
+class SkinModel:
+    r"""The colour of a person's skin: a Gaussian in the chroma plane :math:`(C_r, C_b)` of
+    YCrCb (brightness left out, so that shading does not matter), fitted to pixels known to be
+    skin — the face's, under the tracked mesh. :meth:`probability` is
+    :math:`\exp(-\tfrac12 d^2/k^2)` of the Mahalanobis distance :math:`d` (``k`` = 3: a pixel
+    three standard deviations away counts half… of nothing), used to tell the neck from a
+    collar or a scarf, which the person's matte does not."""
+
+    def __init__(self, pixels: np.ndarray) -> None:
+        chroma = self._chroma(np.asarray(pixels, dtype=np.uint8).reshape(-1, 1, 3))
+        self.mean = chroma.mean(0)
+        self.inv = np.linalg.inv(np.cov(chroma.T) + 4.0 * np.eye(2))
+
+    @staticmethod
+    def _chroma(rgb: np.ndarray) -> np.ndarray:
+        import cv2
+
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb).reshape(-1, 3)[:, 1:].astype(np.float64)
+
+    def probability(self, rgb: np.ndarray, k: float = 3.0) -> np.ndarray:
+        """(H, W) in [0, 1]: how skin-like each pixel of ``rgb`` (H, W, 3) uint8 is."""
+        d = self._chroma(np.ascontiguousarray(rgb)) - self.mean
+        m2 = np.einsum("ni,ij,nj->n", d, self.inv, d)
+        return np.exp(-0.5 * m2 / k**2).reshape(rgb.shape[:2]).astype(np.float32)
+
+
 def head_matte(person: np.ndarray, silhouette: np.ndarray, reach: float,
-               feather: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+               feather: float = 2.0, head: np.ndarray | None = None,
+               skin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(alpha, removed)`` (H, W) float32: the part of the ``person`` matte (H, W) that is
     head, and the part removed as torso (see the module docstring). ``silhouette`` (H, W) bool:
-    pixels covered by the tracked mesh; ``reach`` px: how far from it hair may stand;
-    ``feather`` px: the width of the soft edges.
+    pixels covered by the tracked mesh; ``reach`` px: how far from it hair may stand —
+    from ``head`` (H, W) bool, the silhouette of the mesh above the chin, when given (beside
+    the neck stand the collar and the shoulders, not hair); ``skin`` (H, W) in [0, 1]: how
+    skin-like each pixel is (:class:`SkinModel`): below the chin only skin stays (a collar
+    over the neck goes); ``feather`` px: the width of the soft edges.
 
     >>> person = np.ones((8, 8), np.float32)
     >>> sil = np.zeros((8, 8), bool); sil[1:4, 3:5] = True
@@ -77,8 +109,15 @@ def head_matte(person: np.ndarray, silhouette: np.ndarray, reach: float,
     h, w = person.shape
     if not silhouette.any():
         return np.zeros_like(person), person.astype(np.float32)
-    dist = cv2.distanceTransform((~silhouette).astype(np.uint8), cv2.DIST_L2, 5)
+    grow = head if head is not None and head.any() else silhouette
+    dist = cv2.distanceTransform((~grow).astype(np.uint8), cv2.DIST_L2, 5)
     near = np.clip((reach - dist) / feather + 0.5, 0.0, 1.0)
+    if grow is not silhouette:  # the rest of the mesh (the neck) keeps only its own outline
+        on = cv2.distanceTransform((~silhouette).astype(np.uint8), cv2.DIST_L2, 5)
+        neck = np.clip((feather - on) / feather + 0.5, 0.0, 1.0)
+        if skin is not None:  # and only its skin
+            neck = neck * np.where(near > 0, 1.0, skin)
+        near = np.maximum(near, neck)
     rows = np.arange(h)[:, None].repeat(w, 1)
     bottom = np.where(silhouette, rows, -1).max(0).astype(np.float64)  # lowest row per column
     bottom = maximum_filter1d(bottom, size=2 * int(np.ceil(reach)) + 1, mode="nearest")

@@ -26,6 +26,7 @@ folders, whoever wrote them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -152,16 +153,14 @@ def track_video(
     the photometric refinement (:mod:`nerf_edu.track.refine`): True, a
     :class:`~nerf_edu.track.refine.RefineConfig`, or False to leave the landmark fit as it
     is; ``hair_reach``: how far (metres) beside the mesh's silhouette the matte keeps hair."""
-    from nerf_edu.avatar.groundtruth import render_mesh
     from nerf_edu.avatar.ict import read_ict_model
-    from nerf_edu.avatar.insta import frame_name, write_frame_files, write_obj, write_transforms
+    from nerf_edu.avatar.insta import frame_name
     from nerf_edu.instrument import Stopwatch, progress
-    from nerf_edu.render.rays import Intrinsics
     from nerf_edu.track.correspond import landmark_embedding
     from nerf_edu.track.crop import steady_crop
     from nerf_edu.track.fit import FitConfig, LandmarkModel, fit_sequence
     from nerf_edu.track.landmarks import track_landmarks
-    from nerf_edu.track.matte import PersonSegmenter, head_matte, refine_matte
+    from nerf_edu.track.matte import PersonSegmenter, refine_matte
     from nerf_edu.track.refine import RefineConfig
 
     out = Path(out)
@@ -201,7 +200,7 @@ def track_video(
             model, progress=lambda it: progress(it, desc="placing landmarks on the model",
                                                 **bar))
     seconds["landmark_places"] = sw.seconds
-    config = fit or FitConfig()
+    config = dataclasses.replace(fit) if fit is not None else FitConfig()  # the caller's stays
     config.focal = None if focal is None else focal * crop.scale
     config.focal_prior = config.focal_prior or _focal_prior(track, crop)
     landmark_model = LandmarkModel.from_embedding(model, embedding)
@@ -234,7 +233,7 @@ def track_video(
     # 5. photometric refinement of poses and expressions
     used, triangles, triangle_ids = output_mesh(model)
     region_of = model.triangle_region[triangle_ids]
-    refine_history = []
+    refine_history: list[dict] = []
     if refine is not None and refine is not False:
         with Stopwatch() as sw:
             result, refine_history = _refine(model, landmark_model, result, points, images,
@@ -248,6 +247,50 @@ def track_video(
     error = result.error
 
     # 6. write
+    with Stopwatch() as sw:
+        entries, stats = write_tracked(
+            out, model, result, images, persons, track.frames, n_test, hair_reach=hair_reach,
+            report=lambda names, stats: _report(frames, track, crop, result, size, n_test,
+                                                names, stats, seconds, model_path, embedding,
+                                                frame_name, refine_history),
+            progress=lambda it: progress(it, desc="writing frames", **bar))
+    seconds["write"] = sw.seconds
+    n_triangles = len(output_mesh(model)[1])
+    for note in track.notes:
+        log(f"note: {note}")
+    log(f"{out}: {len(entries)} frames ({len(entries) - n_test} train, {n_test} test), "
+        f"{size}x{size} px, {n_triangles} triangles; torso removed from "
+        f"{100 * np.mean(stats['removed']):.1f}% of the person's matte")
+    return TrackResult(out, len(entries), n_test, len(track.missing), result.focal,
+                       float(np.median(error)), seconds, track.notes)
+
+
+def write_tracked(out: Path, model, result, images: np.ndarray, persons: np.ndarray,
+                  frame_ids, n_test: int, *, hair_reach: float = HAIR_REACH_M,
+                  skin: bool = True, report=None, progress=None) -> tuple[list[dict], dict]:
+    """Write the INSTA folder ``out`` of a finished fit ``result`` (a
+    :class:`~nerf_edu.track.fit.FitResult` at the frames' pixel scale) of the frames
+    ``images`` (T, S, S, 3) uint8 with the person's matte ``persons`` (T, S, S) uint8 (video
+    frame numbers ``frame_ids``). Per frame: the image with the head's matte as alpha
+    (:func:`~nerf_edu.track.matte.head_matte`; with ``skin``, below the chin only what has
+    the colour of the face's skin, :class:`~nerf_edu.track.matte.SkinModel`), the mesh
+    (:func:`output_mesh`), its depth and region labels, the expressions. Then the transforms
+    (the last ``n_test`` frames are the test split), ``canonical.obj``, and ``track.json``
+    (``report(names, stats)``, when given) with its plot. Written under a temporary name
+    beside ``out`` and renamed when complete. Returns the frame entries and the matte's
+    statistics."""
+    import cv2
+
+    from nerf_edu.avatar.groundtruth import render_mesh
+    from nerf_edu.avatar.insta import write_frame_files, write_obj, write_transforms
+    from nerf_edu.render.rays import Intrinsics
+    from nerf_edu.track.matte import SkinModel, head_matte
+
+    size = images.shape[1]
+    used, triangles, triangle_ids = output_mesh(model)
+    region_of = model.triangle_region[triangle_ids]
+    chin = model.vertices[model.landmarks68[8], 1]
+    above_chin = (model.vertices[used][triangles][..., 1] > chin).any(1)
     identity_shape = model.shape(result.identity)[used]
     deltas = model.expression_deltas[:, used].astype(np.float64)
     order = _expression_order(model.expression_names)
@@ -258,56 +301,65 @@ def track_video(
     cam_centre = -np.median(result.translation @ flip, axis=0)  # the head near the origin
     c2w = np.eye(4)
     c2w[:3, 3] = cam_centre
-    intrinsics = Intrinsics(fx=result.focal, fy=result.focal, cx=float(centre[0]),
-                            cy=float(centre[1]), w=size, h=size)
+    intrinsics = Intrinsics(fx=result.focal, fy=result.focal, cx=float(result.centre[0]),
+                            cy=float(result.centre[1]), w=size, h=size)
     entries, stats = [], {"alpha": [], "removed": []}
+
+    def view_of(k: int):
+        shape = identity_shape + np.tensordot(result.expression[k], deltas, axes=1)
+        camera = shape @ result.rotation[k].T + result.translation[k]
+        world = camera @ flip + cam_centre
+        return camera, world, render_mesh(world, triangles, np.ones_like(world), intrinsics,
+                                          c2w, supersample=1)
+
+    skin_model = None
+    if skin:  # the skin's colour, from the face under the mesh in a dozen frames
+        face_region = model.region_names.index("face")
+        pixels = []
+        for k in np.linspace(0, len(images) - 1, min(12, len(images))).astype(int):
+            tri = view_of(k)[2].triangle
+            on_face = (tri >= 0) & (region_of[np.maximum(tri, 0)] == face_region) & \
+                (persons[k] > 200)
+            on_face = cv2.erode(on_face.astype(np.uint8), np.ones((5, 5))) > 0
+            pixels.append(images[k][on_face])
+        skin_model = SkinModel(np.concatenate(pixels))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    frames = range(len(images)) if progress is None else progress(range(len(images)))
     try:
-        with Stopwatch() as sw:
-            write_obj(tmp / "canonical.obj", identity_shape, triangles)
-            for k in progress(range(len(track)), desc="writing frames", **bar):
-                index = int(track.frames[k])
-                shape = identity_shape + np.tensordot(result.expression[k], deltas, axes=1)
-                camera = shape @ result.rotation[k].T + result.translation[k]
-                world = camera @ flip + cam_centre
-                view = render_mesh(world, triangles, np.ones_like(world), intrinsics, c2w,
-                                   supersample=1)
-                person = persons[k].astype(np.float32) / 255
-                depth = float(np.median(camera[:, 2]))
-                alpha, removed = head_matte(person, view.alpha > 0.5,
-                                            reach=hair_reach * result.focal / depth)
-                labels = np.where(view.triangle >= 0,
-                                  region_of[np.maximum(view.triangle, 0)] + 1, 0)
-                labels = np.where((labels == 0) & (alpha > 0.5), 250, labels)
-                labels = np.where(removed > 0.5, 255, labels).astype(np.uint8)
-                rgba = np.concatenate([images[k] / 255.0, alpha[..., None]], -1)
-                entries.append(write_frame_files(
-                    tmp, index, rgba=rgba, depth=view.depth, seg=labels, vertices=world,
-                    triangles=triangles, expression=result.expression[k][order],
-                    expression_header=header))
-                stats["alpha"].append(float(alpha.mean()))
-                stats["removed"].append(float(removed.sum() / max(person.sum(), 1e-9)))
-            write_transforms(tmp, intrinsics, entries, np.repeat(c2w[None], len(entries), 0),
-                             n_test=n_test, n_val=min(5, n_test))
-        seconds["write"] = sw.seconds
-        info = _report(frames, track, crop, result, size, n_test, names, stats, seconds,
-                       model_path, embedding, frame_name, refine_history)
-        (tmp / "track.json").write_text(json.dumps(info, indent=1))
-        _plot(info, tmp / "track.png")
+        write_obj(tmp / "canonical.obj", identity_shape, triangles)
+        for k in frames:
+            camera, world, view = view_of(k)
+            hit = view.triangle >= 0
+            head = hit & above_chin[np.maximum(view.triangle, 0)]
+            person = persons[k].astype(np.float32) / 255
+            depth = float(np.median(camera[:, 2]))
+            alpha, removed = head_matte(
+                person, hit, hair_reach * result.focal / depth, head=head,
+                skin=None if skin_model is None else skin_model.probability(images[k]))
+            labels = np.where(hit, region_of[np.maximum(view.triangle, 0)] + 1, 0)
+            labels = np.where((labels == 0) & (alpha > 0.5), 250, labels)
+            labels = np.where(removed > 0.5, 255, labels).astype(np.uint8)
+            rgba = np.concatenate([images[k] / 255.0, alpha[..., None]], -1)
+            entries.append(write_frame_files(
+                tmp, int(frame_ids[k]), rgba=rgba, depth=view.depth, seg=labels, vertices=world,
+                triangles=triangles, expression=result.expression[k][order],
+                expression_header=header))
+            stats["alpha"].append(float(alpha.mean()))
+            stats["removed"].append(float(removed.sum() / max(person.sum(), 1e-9)))
+        write_transforms(tmp, intrinsics, entries, np.repeat(c2w[None], len(entries), 0),
+                         n_test=n_test, n_val=min(5, n_test))
+        if report is not None:
+            info = report(names, stats)
+            (tmp / "track.json").write_text(json.dumps(info, indent=1))
+            _plot(info, tmp / "track.png")
         if out.exists():
-            out.rmdir()  # empty (checked above)
+            out.rmdir()  # empty (checked before anything was computed)
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    for note in track.notes:
-        log(f"note: {note}")
-    log(f"{out}: {len(entries)} frames ({len(entries) - n_test} train, {n_test} test), "
-        f"{size}x{size} px, {len(triangles)} triangles; torso removed from "
-        f"{100 * np.mean(stats['removed']):.1f}% of the person's matte")
-    return TrackResult(out, len(entries), n_test, len(track.missing), result.focal,
-                       float(np.median(error)), seconds, track.notes)
+    return entries, stats
 
 
 def output_mesh(model, regions=OUTPUT_REGIONS, neck_cut: float = NECK_CUT_M):
@@ -412,15 +464,13 @@ def _report(frames, track, crop, result, size, n_test, names, stats, seconds, mo
 
 
 def _plot(info: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend stays as it is
 
     med = np.array(info["reprojection_px"]["per_frame_median"])
     p90 = np.array(info["reprojection_px"]["per_frame_p90"])
     x = np.arange(len(med))
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig = Figure(figsize=(7, 3))
+    ax = fig.subplots()
     ax.plot(x, p90, lw=0.8, label="90th percentile")
     ax.plot(x, med, lw=1.2, label="median")
     ax.axvspan(len(med) - info["test_frames"] - 0.5, len(med) - 0.5, color="0.9",
@@ -431,4 +481,3 @@ def _plot(info: dict, path: Path) -> None:
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
