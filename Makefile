@@ -15,11 +15,11 @@ $(BIN)/.installed: pyproject.toml
 	# dependency in pyproject.toml is already satisfied and no multi-GB CUDA build is pulled.
 	if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
 	    $(BIN)/python -m pip install -q torch && \
-	    $(BIN)/python -m pip install -q -e ".[test,book,cuda]"; \
+	    $(BIN)/python -m pip install -q -e ".[test,book,track,cuda]"; \
 	else \
 	    ( $(BIN)/python -m pip install -q torch==2.13.0 || \
 	      $(BIN)/python -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu ) && \
-	    $(BIN)/python -m pip install -q -e ".[test,book]"; \
+	    $(BIN)/python -m pip install -q -e ".[test,book,track]"; \
 	fi
 	# Compile the fused CPU kernels now rather than on first use (about 40 s; without a C++
 	# compiler this prints one warning and everything runs on the pure-torch reference).

@@ -24,6 +24,8 @@ TOPICS: dict[str, str] = {
     "grids": "Chapters 5-6: hash encodings (fused vs torch) samples/s, collisions, memory, Fig. 2",
     "skip": "Chapter 6: occupancy grid and early termination: samples/ray, s/step, PSNR, misses",
     "avatar": "Chapter 7: nearest triangle vs brute force, mesh-distance skip, PSNR vs time",
+    "track": "Chapter 8: the face tracker against a rendered video's true meshes, and the "
+             "avatar on the real video",
 }
 
 
