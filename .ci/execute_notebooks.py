@@ -41,7 +41,8 @@ from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
 ROOT = Path(__file__).resolve().parents[1]
 # Seconds each chapter may take in fast mode on 2 cores (from the issues' acceptance criteria).
-BUDGET_S = {"01": 180, "02": 180, "03": 240, "04": 240, "05": 240, "06": 240, "07": 300}
+BUDGET_S = {"01": 180, "02": 180, "03": 240, "04": 240, "05": 240, "06": 240, "07": 300,
+            "08": 330}
 CAPTION = re.compile(r"\*\*Figure (\d+)\.(\d+)\.\*\*")
 UNIT = re.compile(r"\[[^\]]+\]")
 OUTCOMES = "After this chapter you will be able to"

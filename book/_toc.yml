@@ -11,6 +11,7 @@ parts:
       - file: chapters/05_voxel_grids
       - file: chapters/06_hash_encoding
       - file: chapters/07_head_avatars
+      - file: chapters/08_face_tracking
   - caption: Reference
     chapters:
       - file: architecture
