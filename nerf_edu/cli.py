@@ -71,7 +71,7 @@ _TRAIN_OPTIONS = {
     "seed": (int, "random seed"),
     "device": (str, "auto | cpu | cuda"),
     "background": (str, "white | black: colour behind RGBA images"),
-    "field": (str, "ngp / voxel: JSON merged into the field config, e.g. "
+    "field": (str, "ngp / voxel / avatar: JSON merged into the field config, e.g. "
                    "'{\"encoding\": {\"log2_hashmap_size\": 14}}'"),
     "step_size": (float, "ngp / voxel: marching step (default: base box diagonal / 256)"),
     "max_samples_per_ray": (int, "ngp / voxel: a ray with more samples keeps every k-th, k "
@@ -172,6 +172,20 @@ def _wants_avatar(args: argparse.Namespace) -> bool:
     return args.scene is None  # no arguments: the main job, the avatar on the built-in head
 
 
+def _parse_field(options: dict) -> None:
+    """``--field`` is JSON text on the command line: parse it in ``options`` (in place)."""
+    if "field" not in options:
+        return
+    import json
+
+    try:
+        options["field"] = json.loads(options["field"])
+    except json.JSONDecodeError as err:
+        raise UserError(f"--field: not valid JSON ({err.msg} at column {err.colno}); "
+                        "pass an object such as '{\"encoding\": {\"n_levels\": 8}}'"
+                        ) from None
+
+
 def _cmd_train_avatar(args: argparse.Namespace) -> int:
     from nerf_edu.avatar.runs import main_job
 
@@ -184,6 +198,7 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
                         "--data or --scene); it applies to --model nerf|ngp|voxel, e.g. add "
                         "--scene shapes")
     options = {k: getattr(args, k) for k in avatar_options if getattr(args, k) is not None}
+    _parse_field(options)
     if "max_seconds" in options and "steps" not in options and not args.resume:
         options["steps"] = 10**9  # the time budget decides
     if args.data is not None:
@@ -222,15 +237,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         given["occupancy"] = False
     if args.random_background is not None:
         given["random_background"] = args.random_background
-    if "field" in given:
-        import json
-
-        try:
-            given["field"] = json.loads(given["field"])
-        except json.JSONDecodeError as err:
-            raise UserError(f"--field: not valid JSON ({err.msg} at column {err.colno}); "
-                            "pass an object such as '{\"encoding\": {\"n_levels\": 8}}'"
-                            ) from None
+    _parse_field(given)
     out = Path(args.out) if args.out else Path("runs") / (
         Path(args.data).name if args.data else given.get("scene", "shapes"))
     try:

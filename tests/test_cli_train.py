@@ -141,3 +141,14 @@ def test_train_command_parses_back_to_its_options():
     assert (args.model, args.steps, args.lr, args.scene) == ("ngp", 120, 0.002, "sphere")
     assert args.no_occupancy and args.random_background is False and args.strict
     assert train_command({"occupancy": True, "random_background": None}) == "nerf-edu train"
+
+
+def test_field_json_reaches_the_avatar_trainer(monkeypatch, capsys):
+    """`--field` is JSON for the avatar trainer as for the others; bad JSON is one line."""
+    from nerf_edu.avatar import runs
+
+    seen = {}
+    monkeypatch.setattr(runs, "main_job", lambda options, **_: seen.update(options))
+    assert main(["train", "--field", '{"encoding": {"n_levels": 4}}', "--steps", "1"]) == 0
+    assert seen["field"] == {"encoding": {"n_levels": 4}}
+    assert "--field: not valid JSON" in _one_line_error(capsys, ["train", "--field", "{oops"])
