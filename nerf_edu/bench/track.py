@@ -36,7 +36,7 @@ from nerf_edu.instrument import Report
 
 __all__ = ["COLUMNS", "plot", "run", "sizes", "video_path"]
 
-COLUMNS = ["kind", "data", "frames", "rms_mm", "rotation_deg", "inconsistency_mm",
+COLUMNS = ["method", "frames", "rms_mm", "rotation_deg", "inconsistency_mm",
            "reprojection_px", "psnr", "psnr_mask", "baseline_last_psnr", "seconds",
            "seconds_per_frame"]
 
@@ -83,7 +83,8 @@ def _train(data: Path, seconds: float | None, run_dir: Path, **options) -> dict:
 
 
 def _avatar_record(data: str, final: dict, run_dir: Path, **extra) -> dict:
-    return {"kind": "avatar", "data": data, "frames": final["frames"], "psnr": final["psnr"],
+    return {"method": f"avatar on {data}", "kind": "avatar", "data": data,
+            "frames": final["frames"], "psnr": final["psnr"],
             "psnr_mask": final["psnr_mask"], "ssim": final["ssim"],
             "baseline_last_psnr": final["baseline_last_psnr"],
             "baseline_mean_psnr": final["baseline_mean_psnr"],
@@ -123,7 +124,8 @@ def run_synthetic(fast: bool = False, work: Path | None = None) -> Report:
         seconds = time.perf_counter() - start
         errors = compare_with_truth(work / variant, scene, model)
         folders[variant] = work / variant
-        report.add({"kind": "synthetic", "data": variant, "frames": result.frames,
+        report.add({"method": f"tracker ({variant}) vs truth", "kind": "synthetic",
+                    "data": variant, "frames": result.frames,
                     "rms_mm": float(np.median(errors["rms_mm"])),
                     "rotation_deg": float(np.median(errors["rotation_deg"])),
                     "rotation_max_deg": float(errors["rotation_deg"].max()),
@@ -167,7 +169,8 @@ def run_video(fast: bool = False, work: Path | None = None) -> Report:
     result = track_video(source, work / "video", size=size["video_size"], ict=ict_path(),
                          show_progress=False, log=lambda *_: None)
     seconds = time.perf_counter() - start
-    report.add({"kind": "video", "data": "video", "frames": result.frames,
+    report.add({"method": "tracker on the video", "kind": "video", "data": "video",
+                "frames": result.frames,
                 "reprojection_px": result.median_error_px, "seconds": seconds,
                 "seconds_per_frame": seconds / result.frames, "folder": str(work / "video"),
                 **{f"{k}_seconds": v for k, v in result.seconds.items()}})
