@@ -76,13 +76,14 @@ INSTA_HASHGRID: dict[str, Any] = {"otype": "HashGrid", "n_levels": 16, "n_featur
                                   "log2_hashmap_size": 18, "base_resolution": 16,
                                   "finest_resolution": 2048}
 
-#: The CPU default: same structure, 8 levels × 2 features, T = 2^15, N 16..128 over the
-#: canonical box (≈ 3 mm cells on a 0.4 m box: about a pixel's footprint at 128 px, half of
-#: it at 64 px). Per step the optimiser touches the whole table, so a small T is what keeps CPU
-#: steps fast.
-CPU_HASHGRID: dict[str, Any] = {"otype": "HashGrid", "n_levels": 8, "n_features_per_level": 2,
-                                "log2_hashmap_size": 15, "base_resolution": 16,
-                                "finest_resolution": 128}
+#: The CPU default: same structure, 9 levels × 2 features, T = 2^16, N 16..256 over the
+#: canonical box (≈ 1.4 mm cells on a 0.35 m box: half a pixel's footprint on a head filling
+#: 128 px, so a texture that changes from pixel to pixel — skin pattern, hair strands — can be
+#: held; N = 128 held only about a pixel and blurred it). Per step the optimiser touches the
+#: whole table, so a small T is what keeps CPU steps fast.
+CPU_HASHGRID: dict[str, Any] = {"otype": "HashGrid", "n_levels": 9, "n_features_per_level": 2,
+                                "log2_hashmap_size": 16, "base_resolution": 16,
+                                "finest_resolution": 256}
 
 DEFAULT_AVATAR_CONFIG: dict[str, Any] = {
     "encoding": CPU_HASHGRID,
