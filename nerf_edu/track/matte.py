@@ -65,8 +65,8 @@ class SkinModel:
     YCrCb (brightness left out, so that shading does not matter), fitted to pixels known to be
     skin — the face's, under the tracked mesh. :meth:`probability` is
     :math:`\exp(-\tfrac12 d^2/k^2)` of the Mahalanobis distance :math:`d` (``k`` = 3: a pixel
-    three standard deviations away counts half… of nothing), used to tell the neck from a
-    collar or a scarf, which the person's matte does not."""
+    three standard deviations from the skin's mean counts 0.61, one at six 0.14), used to tell
+    the neck from a collar or a scarf, which the person's matte does not."""
 
     def __init__(self, pixels: np.ndarray) -> None:
         chroma = self._chroma(np.asarray(pixels, dtype=np.uint8).reshape(-1, 1, 3))

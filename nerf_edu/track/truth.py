@@ -66,6 +66,13 @@ def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
 
 
+def _in_camera(world: np.ndarray, entry: dict) -> np.ndarray:
+    r"""World points (N, 3) in the frame of the camera of a frame ``entry`` (its camera-to-world
+    ``transform_matrix``): :math:`R^\top(\mathbf x - \mathbf t)`."""
+    c2w = np.asarray(entry["transform_matrix"], dtype=np.float64)
+    return (world - c2w[:3, 3]) @ c2w[:3, :3]
+
+
 def compare_with_truth(tracked: str | Path, truth: str | Path, model, *,
                        region: str = "face") -> dict:
     """Per-frame errors of the tracked INSTA folder ``tracked`` against ``truth`` (the folder
@@ -89,10 +96,8 @@ def compare_with_truth(tracked: str | Path, truth: str | Path, model, *,
                          f"ones; compare sequences of the same frames")
     rms, angles, local = [], [], []
     for mine, real in zip(ours, theirs, strict=True):
-        v_true = read_obj(truth / real["mesh_path"])[0][at_truth] \
-            - np.asarray(real["transform_matrix"])[:3, 3]
-        v_mine = read_obj(tracked / mine["mesh_path"])[0][at_track] \
-            - np.asarray(mine["transform_matrix"])[:3, 3]
+        v_true = _in_camera(read_obj(truth / real["mesh_path"])[0][at_truth], real)
+        v_mine = _in_camera(read_obj(tracked / mine["mesh_path"])[0][at_track], mine)
         d = v_mine - v_true
         rms.append(float(np.sqrt((d**2).sum(1).mean()) * 1e3))
         R = kabsch(v_true, v_mine)
