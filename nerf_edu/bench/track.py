@@ -15,8 +15,9 @@ tracked ones for the same seconds: what tracking error costs in test PSNR.
 avatar trained on it with ``nerf-edu train --data DIR``'s (a time budget): seconds per stage,
 landmark reprojection error, test PSNR over the whole frame and inside the matte, against the
 answers that need no model (the last training frame for every test frame, the mean training
-frame). The full size is the acceptance run of the tracker; ``--fast`` uses the first 60
-frames at 128² and trains for a minute.
+frame). The full size is the acceptance run of the tracker, and trains both maps into the
+canonical space; ``--fast`` (:func:`sizes`) tracks every tenth frame at 128² and trains the
+affine map for 40 s.
 
 Records: ``kind="synthetic"`` (one per tracker variant: errors, seconds), ``kind="avatar"``
 (one per training: ``data`` = truth | landmarks | refined | video), ``kind="video"`` (the real
