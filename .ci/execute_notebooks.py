@@ -7,6 +7,10 @@ Fails (exit 1, one line per problem naming the notebook and the cell) when
 - a source notebook in chapters/ carries outputs or execution counts (they are committed clean);
 - a chapter does not open with its outcomes ("After this chapter you will be able to" and a list)
   or does not end with "## Exercises";
+- a section heading is not numbered as the chapter's: "## C.K Title" with C the chapter and
+  K = 1, 2, ... in order (only "## Exercises" goes without a number);
+- the prose types a measured-looking number instead of gluing the value a cell computed (a
+  number with a unit such as dB, s, ×, %, MB or px: see .ci/prose_numbers.py);
 - a cell raises, or a code cell of the executed copy has no execution_count or an error output;
 - a figure has an axis without a label, or a numeric axis whose label has no unit in brackets
   ("[s]", "[dB]", "[px]", "[dimensionless]", ...);
@@ -38,6 +42,9 @@ from pathlib import Path
 import nbformat
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError, CellTimeoutError
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import prose_numbers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # Seconds each chapter may take in fast mode on 2 cores (from the issues' acceptance criteria).
@@ -159,6 +166,17 @@ def check_source(nb, name: str) -> list[str]:
                 and re.match(r"\s*## ", c.source)]
     if not headings or not re.match(r"\s*## Exercises\b", headings[-1]):
         problems.append(f"{name}: the last section must be '## Exercises'")
+    chapter = int(name[:2]) if name[:2].isdigit() else None
+    number = 0
+    for heading in headings:
+        title = heading.strip().splitlines()[0]
+        if re.match(r"## Exercises\b", title) or chapter is None:
+            continue
+        number += 1
+        if not title.startswith(f"## {chapter}.{number} "):
+            problems.append(f"{name}: section '{title}' should be numbered "
+                            f"'## {chapter}.{number} ...' (chapter.section, in order)")
+    problems += prose_numbers.check_notebook(nb, name)
     answers = [i for i, c in enumerate(nb.cells) if "exercise-answer" in _tags(c)]
     if not answers:
         problems.append(f"{name}: no cell tagged 'exercise-answer'")
