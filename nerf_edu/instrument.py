@@ -42,7 +42,9 @@ __all__ = [
     "machine_info",
     "measure",
     "progress",
+    "paired_difference",
     "record",
+    "seed_spread",
     "source",
     "sweep",
     "work_precision_plot",
@@ -364,6 +366,59 @@ class Report:
 # --------------------------------------------------------------------------------------------
 # Analysis and plots
 # --------------------------------------------------------------------------------------------
+
+
+def seed_spread(records: Iterable[Mapping[str, Any]], value: str = "psnr",
+                by: str = "method") -> list[dict]:
+    """Mean and spread of ``value`` over repeated runs (seeds), per ``by``: one dict per group,
+    in first-seen order, with ``n``, ``mean``, ``std`` (sample standard deviation, ``ddof=1``;
+    0 for one run), ``se`` (standard error ``std / sqrt(n)``), ``min``, ``max`` and the
+    ``values``.
+
+    >>> rows = seed_spread([{"method": "a", "psnr": 20.0}, {"method": "a", "psnr": 22.0}])
+    >>> rows[0]["mean"], rows[0]["std"], rows[0]["min"], rows[0]["max"]
+    (21.0, 1.4142135623730951, 20.0, 22.0)
+    """
+    groups: dict[Any, list[float]] = {}
+    for rec in records:
+        groups.setdefault(rec[by], []).append(float(rec[value]))
+    out = []
+    for name, values in groups.items():
+        n = len(values)
+        mean = sum(values) / n
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+        out.append({by: name, "n": n, "mean": mean, "std": std, "se": std / math.sqrt(n),
+                    "min": min(values), "max": max(values), "values": values})
+    return out
+
+
+def paired_difference(records: Iterable[Mapping[str, Any]], a: Any, b: Any,
+                      value: str = "psnr", by: str = "method", pair: str = "seed") -> dict:
+    """``value`` of ``a`` minus that of ``b``, paired by ``pair`` (the same seed: same data,
+    initial draws and batches where the two runs share them): ``n``, ``mean``, ``std``,
+    ``se``, ``min``, ``max``, ``values`` and ``resolved`` — True when the margin exceeds the
+    spread: every pair differs with the same sign and ``|mean| > 2 se`` (with 3 seeds that is
+    the least a claim "a beats b" needs). A claim is asserted only when it is resolved.
+
+    >>> recs = [{"method": m, "seed": s, "psnr": p} for m, s, p in
+    ...         [("a", 0, 21.0), ("b", 0, 20.0), ("a", 1, 22.0), ("b", 1, 20.5),
+    ...          ("a", 2, 21.5), ("b", 2, 20.4)]]
+    >>> d = paired_difference(recs, "a", "b")
+    >>> round(d["mean"], 3), d["resolved"]
+    (1.2, True)
+    """
+    values: dict[Any, dict[Any, float]] = {}
+    for rec in records:
+        if rec[by] in (a, b):
+            values.setdefault(rec[pair], {})[rec[by]] = float(rec[value])
+    diffs = [v[a] - v[b] for v in values.values() if a in v and b in v]
+    if not diffs:
+        raise ValueError(f"paired_difference: no {pair} has both {a!r} and {b!r}")
+    row = seed_spread([{"d": 0, "v": d} for d in diffs], value="v", by="d")[0]
+    same_sign = all(d > 0 for d in diffs) or all(d < 0 for d in diffs)
+    row["resolved"] = bool(len(diffs) > 1 and same_sign and abs(row["mean"]) > 2 * row["se"])
+    del row["d"]
+    return row
 
 
 def fit_order(sizes: Sequence[float], errors: Sequence[float]) -> float:

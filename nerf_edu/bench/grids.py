@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -43,7 +44,9 @@ __all__ = [
     "MLP_LR",
     "MLP_FIELD",
     "NGP_HASH",
+    "RECORD",
     "bench_fig2",
+    "fig2_summary",
     "bench_log2t",
     "bench_voxel_vs_mlp",
     "bench_collisions",
@@ -166,25 +169,56 @@ def bench_memory(resolutions=(16, 32, 64, 128, 256, 512), n_features: int = 4) -
 #: run, as ``nerf-edu train --lr LR`` does.
 GRID_LR, MLP_LR = 1e-2, 2e-3
 
-#: The Fig. 2 contenders: name -> (``--model``, ``--field``, other options) of ``nerf-edu
-#: train``. Only the field (and its learning rate) differs — instant-ngp's protocol: the same
-#: network behind each encoding, and, for the frequency encoding, a larger MLP. Everything
-#: else is the trainer's default for ``--model ngp``: renderer, occupancy grid (updated every
-#: 16 steps), step size (diagonal / 256), Adam and the decaying schedule.
+#: The 8-level hash field of Chapter 6's table-size study (``bench_log2t``), of ``bench skip``
+#: and of Chapter 6's exercise: L = 8 levels × F = 2, T = 2^14, N 16 … 273 (b = 1.5).
+HASH_FIELD: tuple[str, dict, dict] = (
+    "ngp", {"encoding": {**NGP_HASH, "n_levels": 8, "log2_hashmap_size": 14,
+                         "per_level_scale": 1.5}}, {"lr": GRID_LR})
+
+#: Finest resolution of Fig. 2's 16-level hash grids: that of :data:`HASH_FIELD` (16 · 1.5^7),
+#: cells of about a quarter of a pixel's footprint at 64 px.
+FIG2_FINEST = 273
+
+
+def _fig2_hash(log2: int) -> dict:
+    from nerf_edu.fields.hashgrid import growth_factor
+
+    return {"encoding": {**NGP_HASH, "log2_hashmap_size": log2,
+                         "per_level_scale": growth_factor(16, FIG2_FINEST, 16)}}
+
+
+#: The Fig. 2 contenders, as instant-ngp measured them: name -> (``--model``, ``--field``,
+#: other options) of ``nerf-edu train``. Only the field (and its learning rate) differs;
+#: everything else is the trainer's default for ``--model ngp``: renderer, occupancy grid
+#: (updated every 16 steps), step size (diagonal / 256), Adam and the decaying schedule.
+#: As in the paper, the frequency encoding (its (b)) sits in front of a large MLP — NeRF's
+#: 8 layers of 256 — so that its trainable parameters match those of the hash grid with
+#: T = 2^14 (its (e): 16 levels × 2 features, a tiny MLP; the table holds nearly all of them);
+#: the dense grid (c) and the larger table T = 2^19 (f) complete the figure. The grids train
+#: at instant-ngp's 1e-2; the MLP at :data:`MLP_LR`.
 FIG2_MODELS: dict[str, tuple[str, dict, dict]] = {
     "frequency + MLP": ("ngp", {"encoding": {"otype": "Frequency", "n_frequencies": 8},
-                                "density_mlp": {"width": 224, "depth": 5}}, {"lr": MLP_LR}),
+                                "density_mlp": {"width": 256, "depth": 8}}, {"lr": MLP_LR}),
     "dense grid 40^3": ("voxel", {
         "encoding": {"otype": "VoxelGrid", "resolution": 40, "n_features": 4}},
         {"lr": GRID_LR}),
-    "hash T=2^14": ("ngp", {"encoding": {**NGP_HASH, "n_levels": 8, "log2_hashmap_size": 14,
-                                         "per_level_scale": 1.5}}, {"lr": GRID_LR}),
-    "hash T=2^17": ("ngp", {"encoding": {**NGP_HASH, "n_levels": 8, "log2_hashmap_size": 17,
-                                         "per_level_scale": 1.5}}, {"lr": GRID_LR}),
+    "hash T=2^14": ("ngp", _fig2_hash(14), {"lr": GRID_LR}),
+    "hash T=2^19": ("ngp", _fig2_hash(19), {"lr": GRID_LR}),
 }
+#: Fig. 2's two fields of similar parameter counts whose training times the paper compares.
+FIG2_PAIR = ("frequency + MLP", "hash T=2^14")
+#: Seeds of the Fig. 2 runs (each trains every field; means and spreads are over these).
+FIG2_SEEDS = (0, 1, 2)
+#: Held-out views every evaluation of the benchmark fits scores, and the pixels per view of
+#: Fig. 2's periodic evaluations (every other pixel of each axis at 64 px, a quarter of that
+#: at FAST's 32 px; the final evaluation scores every pixel): the frequency field's large MLP
+#: makes evaluations as costly as steps.
+FIT_VIEWS, FIT_EVAL_PIXELS = 4, 1024
 
-#: Field evaluations per step of the fits (``--batch-samples``, see :func:`fit_config`).
-FIT_SAMPLES = 2**14
+#: Field evaluations per step of the fits (``--batch-samples``, see :func:`fit_config`); Fig. 2
+#: takes a quarter of that in FAST mode, where the frequency field's large MLP would take most
+#: of CI's minutes.
+FIT_SAMPLES, FAST_SAMPLES = 2**14, 2**12
 #: Steps of the fits in FAST mode (the full runs: Fig. 2 600, Chapter 5 500, log2 T 400).
 FAST_STEPS = 120
 
@@ -202,7 +236,8 @@ def fit_config(model: str, field: Mapping[str, Any], *, steps: int, fast: bool =
     rays learned less in the same steps (600 steps at 64 px: hash 20.2 against 23.1 dB,
     frequency 22.6 against 24.6 dB)."""
     settings = dict(model=model, field=copy.deepcopy(dict(field)), steps=steps,
-                    scene="shapes", scene_size=32 if fast else 64, batch_samples=FIT_SAMPLES,
+                    scene="shapes", scene_size=32 if fast else 64,
+                    batch_samples=FIT_SAMPLES,
                     eval_every=max(1, steps // 8), eval_views=1, checkpoint_every=steps)
     return TrainConfig(**{**settings, **options})
 
@@ -281,37 +316,102 @@ def time_to_reach(history: list[dict], target_psnr: float, key: str = "seconds")
 
 
 def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] | None = None,
-               steps: int | None = None, scene_size: int | None = None) -> list[dict]:
-    """The Fig. 2 comparison on the built-in ``shapes`` scene: each of ``models`` (default
+               steps: int | None = None, scene_size: int | None = None, seeds=None,
+               eval_views: int = FIT_VIEWS, pair: tuple[str, str] = FIG2_PAIR,
+               runs: dict | None = None) -> list[dict]:
+    """Fig. 2 on the built-in ``shapes`` scene: each of ``models`` (default
     :data:`FIG2_MODELS`) trained by the trainer with ``nerf-edu train``'s settings
-    (:func:`fit_config`), interleaved.
+    (:func:`fit_config`), interleaved, for the same number of steps, once per seed in
+    ``seeds`` (default :data:`FIG2_SEEDS`); every evaluation scores ``eval_views`` held-out
+    views. Records: every evaluation (``kind="fit"``, with ``seed``), then per seed one
+    ``kind="fig2"`` record per model, read two ways against the first model of ``pair`` (the
+    frequency encoding):
 
-    The last record of each model gets the training time (``time_to_frequency_psnr``), CPU
-    time and steps it took to reach the first model's final PSNR (``inf`` if it never did),
-    and, against the first model, the times to a **common** PSNR, the higher one both reach
-    (the lower of the two final PSNRs, ``common_psnr``): ``time_to_common_psnr`` (this model)
-    and ``frequency_time_to_common_psnr`` (the first model), with their CPU-time and steps
-    counterparts — the speed-up is their ratio."""
+    - **the paper's protocol** — equal steps: ``seconds``, ``cpu_seconds`` and ``psnr`` at the
+      last step, and ``time_ratio`` / ``cpu_time_ratio``, the frequency field's training time
+      over this model's, with ``psnr_gap`` (this model's final PSNR minus the frequency
+      field's);
+    - **the stricter view** — time to a common PSNR, the lower of the two final PSNRs
+      (``common_psnr``): ``time_to_common_psnr`` (this model) and
+      ``frequency_time_to_common_psnr``, with their CPU-time and steps counterparts
+      (``inf`` if never reached) — the speed-up is their ratio.
+
+    ``runs``, a dict, receives the trained :class:`~nerf_edu.train.Training` of each model
+    (of the last seed), e.g. to render them."""
     data = fit_scene(fast, scene_size)
     steps = steps or (FAST_STEPS if fast else 600)
     models = models or FIG2_MODELS
-    configs = {name: fit_config(model, field, steps=steps, fast=fast,
-                                scene_size=scene_size or (32 if fast else 64), **options)
-               for name, (model, field, options) in models.items()}
-    out, _ = fit_interleaved(configs, data, desc="Fig. 2 (interleaved)")
-    first = [r for r in out if r["method"] == next(iter(models))]
-    target = max(r["psnr"] for r in first)
-    for name in models:
-        hist = [r for r in out if r["method"] == name]
-        last = hist[-1]
-        common = min(max(r["psnr"] for r in hist), target)
-        last.update(common_psnr=common)
-        for key, what in (("seconds", "time_to"), ("cpu_seconds", "cpu_time_to"),
-                          ("steps", "steps_to")):
-            last[f"{what}_frequency_psnr"] = time_to_reach(hist, target, key=key)
-            last[f"{what}_common_psnr"] = time_to_reach(hist, common, key=key)
-            last[f"frequency_{what}_common_psnr"] = time_to_reach(first, common, key=key)
+    seeds = FIG2_SEEDS if seeds is None else seeds
+    reference = pair[0]
+    fits, summaries = [], []
+    for seed in seeds:
+        configs = {name: fit_config(model, field, steps=steps, fast=fast,
+                                    scene_size=scene_size or (32 if fast else 64), seed=seed,
+                                    eval_views=eval_views,
+                                    eval_pixels=FIT_EVAL_PIXELS // (4 if fast else 1),
+                                    **{"batch_samples": FAST_SAMPLES if fast else FIT_SAMPLES,
+                                       **options})
+                   for name, (model, field, options) in models.items()}
+        out, trained = fit_interleaved(configs, data, desc=f"Fig. 2, seed {seed} (interleaved)")
+        if runs is not None:
+            runs.update(trained)
+        for r in out:
+            r["seed"] = seed
+        fits += out
+        first = [r for r in out if r["method"] == reference]
+        ref = first[-1]
+        for name in models:
+            hist = [r for r in out if r["method"] == name]
+            last = hist[-1]
+            common = min(last["psnr"], ref["psnr"])
+            row = {k: last[k] for k in ("method", "params", "steps", "seconds", "cpu_seconds",
+                                        "psnr", "ssim", "samples_per_ray", "options")}
+            row.update(kind="fig2", seed=seed, common_psnr=common,
+                       time_ratio=ref["seconds"] / last["seconds"],
+                       cpu_time_ratio=ref["cpu_seconds"] / last["cpu_seconds"],
+                       psnr_gap=last["psnr"] - ref["psnr"])
+            for key, what in (("seconds", "time_to"), ("cpu_seconds", "cpu_time_to"),
+                              ("steps", "steps_to")):
+                row[f"{what}_common_psnr"] = time_to_reach(hist, common, key=key)
+                row[f"frequency_{what}_common_psnr"] = time_to_reach(first, common, key=key)
+            row["cpu_speedup_to_common_psnr"] = (row["frequency_cpu_time_to_common_psnr"]
+                                                 / row["cpu_time_to_common_psnr"])
+            summaries.append(row)
+    return fits + summaries
+
+
+def fig2_summary(records: list[dict], pair: tuple[str, str] = FIG2_PAIR) -> list[dict]:
+    """Fig. 2 over its seeds: per model (``kind="fig2"`` records of :func:`bench_fig2`), the
+    mean, standard deviation and range over seeds of the final PSNR, of the training time
+    (wall and CPU) and of the ratios to the frequency field (``pair[0]``) at equal steps
+    (``cpu_time_ratio``) and to a common PSNR (``cpu_speedup_to_common_psnr``), and the PSNR
+    gap to the frequency field with :func:`~nerf_edu.instrument.paired_difference`'s
+    ``resolved`` (whether that gap exceeds its spread over seeds)."""
+    from nerf_edu.instrument import paired_difference, seed_spread
+
+    rows = [r for r in records if r.get("kind") == "fig2"]
+    out = []
+    for name in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == name]
+        row = {"method": name, "params": mine[0]["params"], "steps": mine[0]["steps"],
+               "seeds": len(mine)}
+        for key in ("psnr", "seconds", "cpu_seconds", "time_ratio", "cpu_time_ratio",
+                    "cpu_speedup_to_common_psnr", "psnr_gap"):
+            values = [{"method": name, key: float(r[key])} for r in mine
+                      if isinstance(r[key], (int, float)) and math.isfinite(r[key])]
+            if values:
+                s = seed_spread(values, key)[0]
+                row.update({key: s["mean"], f"{key}_std": s["std"], f"{key}_min": s["min"],
+                            f"{key}_max": s["max"]})
+        if name != pair[0]:
+            gap = paired_difference(rows, name, pair[0])
+            row["psnr_gap_resolved"] = gap["resolved"]
+        out.append(row)
     return out
+
+
+#: The committed record of the full-size ``nerf-edu bench grids`` run that Chapter 6 reads.
+RECORD = Path(__file__).resolve().parent / "records" / "grids.json"
 
 
 def fit_scene(fast: bool, scene_size: int | None = None):
@@ -325,48 +425,60 @@ MLP_FIELD = {"encoding": {"otype": "Frequency", "n_frequencies": 6},
              "density_mlp": {"width": 64, "depth": 4}}
 
 
-def bench_voxel_vs_mlp(fast: bool = False, resolutions=None, steps: int | None = None
-                       ) -> list[dict]:
+def bench_voxel_vs_mlp(fast: bool = False, resolutions=None, steps: int | None = None,
+                       seeds=(0,), eval_views: int = 1) -> list[dict]:
     """Chapter 5: ``nerf-edu train --model voxel`` at several resolutions against an MLP field
     (:data:`MLP_FIELD`, ``--model ngp`` with the frequency encoding) on the built-in scene:
-    the trainer's steps and settings, only the field differs. One record per evaluation
-    (``kind="fit"``; learning rates :data:`GRID_LR` and :data:`MLP_LR`) plus ``resolution``,
-    ``grid_bytes`` (the grid's parameters) and
-    ``seconds_per_step``."""
+    the trainer's steps and settings, only the field differs. For each of ``seeds`` (the
+    trainer's ``--seed``: initial fields, batches, jitter) the fields train interleaved; each
+    evaluation scores ``eval_views`` held-out views. One record per evaluation
+    (``kind="fit"``; learning rates :data:`GRID_LR` and :data:`MLP_LR`) plus ``seed``,
+    ``resolution``, ``grid_bytes`` (the grid's parameters) and ``seconds_per_step``."""
     data = fit_scene(fast)
     steps = steps or (FAST_STEPS if fast else 500)
     resolutions = resolutions or ((8, 16, 32) if fast else (8, 16, 32, 64, 96))
-    configs = {f"voxel {n}^3": fit_config("voxel", {"encoding": {
-        "otype": "VoxelGrid", "resolution": n, "n_features": 4}}, steps=steps, fast=fast,
-        lr=GRID_LR) for n in resolutions}
-    configs["MLP (Chapter 3's encoding)"] = fit_config("ngp", MLP_FIELD, steps=steps, fast=fast,
-                                                       lr=MLP_LR)
-    out, runs = fit_interleaved(configs, data, desc="voxel vs MLP (interleaved)")
-    for name, run in runs.items():
-        enc = run.fields["field"].encoding
-        hist = [r for r in out if r["method"] == name]
-        for r in hist:
-            r.update(resolution=getattr(enc, "resolution", None),
-                     grid_bytes=enc.memory_bytes() if run.config.model == "voxel" else 0,
-                     seconds_per_step=hist[-1]["seconds"] / steps)
+    out = []
+    for seed in seeds:
+        configs = {f"voxel {n}^3": fit_config("voxel", {"encoding": {
+            "otype": "VoxelGrid", "resolution": n, "n_features": 4}}, steps=steps, fast=fast,
+            lr=GRID_LR, seed=seed, eval_views=eval_views) for n in resolutions}
+        configs["MLP (Chapter 3's encoding)"] = fit_config(
+            "ngp", MLP_FIELD, steps=steps, fast=fast, lr=MLP_LR, seed=seed,
+            eval_views=eval_views)
+        records, runs = fit_interleaved(configs, data,
+                                        desc=f"voxel vs MLP, seed {seed} (interleaved)")
+        for name, run in runs.items():
+            enc = run.fields["field"].encoding
+            hist = [r for r in records if r["method"] == name]
+            for r in hist:
+                r.update(seed=seed, resolution=getattr(enc, "resolution", None),
+                         grid_bytes=enc.memory_bytes() if run.config.model == "voxel" else 0,
+                         seconds_per_step=hist[-1]["seconds"] / steps)
+        out += records
     return out
 
 
-def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None) -> list[dict]:
-    """Chapter 6: PSNR against the table size, log2 T in 14…22, for the 8-level hash field of
-    :data:`FIG2_MODELS` at equal steps (``kind="log2t"``, last evaluation of each)."""
+def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None, seeds=None,
+                eval_views: int = FIT_VIEWS) -> list[dict]:
+    """Chapter 6: PSNR against the table size, log2 T in 14…22, for the 8-level hash field
+    :data:`HASH_FIELD` at equal steps (``kind="log2t"``, last evaluation of each), once per
+    seed in ``seeds`` (default :data:`FIG2_SEEDS`), ``eval_views`` held-out views each."""
     data = fit_scene(fast)
     steps = steps or (FAST_STEPS if fast else 400)
     log2_sizes = log2_sizes or ((14, 18, 22) if fast else (14, 16, 18, 20, 22))
-    model, field, options = FIG2_MODELS["hash T=2^14"]
-    configs = {f"hash T=2^{log2}": fit_config(
-        model, {**field, "encoding": {**field["encoding"], "log2_hashmap_size": log2}},
-        steps=steps, fast=fast, eval_every=steps, **options) for log2 in log2_sizes}
-    out, runs = fit_interleaved(configs, data, desc="log2 T (interleaved)")
-    return [{**rec, "kind": "log2t", "log2_hashmap_size": log2,
-             "table_params": runs[rec["method"]].fields["field"].encoding.n_params(),
-             "seconds_per_step": rec["seconds"] / steps}
-            for rec, log2 in zip(out, log2_sizes, strict=True)]
+    model, field, options = HASH_FIELD
+    out = []
+    for seed in FIG2_SEEDS if seeds is None else seeds:
+        configs = {f"hash T=2^{log2}": fit_config(
+            model, {**field, "encoding": {**field["encoding"], "log2_hashmap_size": log2}},
+            steps=steps, fast=fast, eval_every=steps, seed=seed, eval_views=eval_views,
+            **options) for log2 in log2_sizes}
+        records, runs = fit_interleaved(configs, data, desc=f"log2 T, seed {seed} (interleaved)")
+        out += [{**rec, "kind": "log2t", "seed": seed, "log2_hashmap_size": log2,
+                 "table_params": runs[rec["method"]].fields["field"].encoding.n_params(),
+                 "seconds_per_step": rec["seconds"] / steps}
+                for rec, log2 in zip(records, log2_sizes, strict=True)]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -424,14 +536,14 @@ def plot(report: Report, path=None):
     axes[2].set_ylabel("parameters memory [MiB]")
     axes[2].set_title("memory against resolution")
     axes[2].legend(fontsize=7)
-    fits = report.where(kind="fit")
+    fits = [r for r in report.where(kind="fit") if r.get("seed", 0) == FIG2_SEEDS[0]]
     for name in dict.fromkeys(r["method"] for r in fits):
         rows = [r for r in fits if r["method"] == name]
         axes[3].plot([r["seconds"] for r in rows], [r["psnr"] for r in rows], "o-", ms=3,
                      label=f"{name} ({rows[-1]['params'] / 1e3:.0f}k params)")
     axes[3].set_xlabel("training time [s]")
     axes[3].set_ylabel("held-out PSNR [dB]")
-    axes[3].set_title("Fig. 2 on the built-in scene")
+    axes[3].set_title(f"Fig. 2 on the built-in scene (seed {FIG2_SEEDS[0]})")
     axes[3].legend(fontsize=7)
     for name in dict.fromkeys(r["method"] for r in fits):
         rows = [r for r in fits if r["method"] == name]

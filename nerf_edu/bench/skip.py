@@ -22,7 +22,7 @@ import torch
 
 from nerf_edu.bench.grids import (
     FAST_STEPS,
-    FIG2_MODELS,
+    HASH_FIELD,
     fit_config,
     fit_interleaved,
     fit_scene,
@@ -49,7 +49,7 @@ def run(fast: bool = False) -> Report:
     report = Report("skip")
     data = fit_scene(fast)
     steps = FAST_STEPS if fast else 400
-    model, field, options = FIG2_MODELS["hash T=2^14"]
+    model, field, options = HASH_FIELD
     # the trainer with both skips and with none (`nerf-edu train --model ngp --epsilon 1e-4`
     # against `--no-occupancy`), interleaved: their seconds per step measured in one run
     configs = {f"train {name}": fit_config(model, field, steps=steps, fast=fast,

@@ -488,8 +488,8 @@ class HashGrid(nn.Module):
     def count_collisions(
         self, points: torch.Tensor | None = None, max_vertices: int = 2**26
     ) -> list[dict[str, Any]]:
-        """Hash collisions per level: how many distinct vertices share a table slot with
-        another one.
+        """Hash collisions per level: how many distinct vertices share a table slot with an
+        earlier one (every occupied slot's first vertex is not counted).
 
         Over every vertex of the grid (``points=None``; levels with more than ``max_vertices``
         vertices are reported with ``collisions=None``), or over the vertices touched by
