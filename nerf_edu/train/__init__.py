@@ -18,6 +18,7 @@ from nerf_edu.run.checkpoint import (
 from nerf_edu.run.metrics import mse_to_psnr, psnr, ssim
 from nerf_edu.train.config import MODELS, TrainConfig
 from nerf_edu.train.models import REGISTRY, ModelSpec, model_spec
+from nerf_edu.train.nerf_step import nerf_training_step
 from nerf_edu.train.rendering import RayRender, ray_bounds, render_image, render_rays
 from nerf_edu.train.trainer import (
     Step,
@@ -56,6 +57,7 @@ __all__ = [
     "load_run",
     "model_spec",
     "mse_to_psnr",
+    "nerf_training_step",
     "psnr",
     "ray_bounds",
     "render_image",
