@@ -15,6 +15,11 @@ so far, evaluations excluded), ``psnr`` (held out), ``psnr_train``, ``params``, 
 (training points).
 
 ``nerf-edu bench encoding [--fast]``; ``--fast`` trains fewer steps on a smaller image.
+
+:func:`learning_times` measures spectral bias itself: the same network, without an encoding,
+fits a sum of equal sinusoids (:func:`sines_signal`), and the step at which each frequency's
+residual has fallen to 1/e of its start is recorded; :func:`growth_fits` fits those times with a
+power law and with an exponential in the frequency.
 """
 
 from __future__ import annotations
@@ -36,19 +41,26 @@ __all__ = [
     "COLUMNS",
     "LEVELS",
     "VARIANTS",
+    "SINE_FREQUENCIES",
     "FitResult",
+    "LearningTimes",
     "Signal",
+    "component_amplitudes",
     "encoding_config",
     "final",
     "fit",
+    "growth_fits",
     "image_signal",
+    "learning_times",
     "nyquist_level",
     "plot",
     "plot_fits",
+    "plot_learning_times",
     "procedural_image",
     "psnr",
     "run",
     "signal_1d",
+    "sines_signal",
     "sizes",
     "torch_threads",
     "train_spacing",
@@ -65,11 +77,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
 LEVELS = (2, 4, 6, 8, 10)
 
 
+#: Frequencies k of :func:`sines_signal`'s terms sin(πkx) (k periods on [−1, 1]); ``--fast``
+#: measures those up to ``sizes(True)["sine_k_max"]``.
+SINE_FREQUENCIES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
+
+
 def sizes(fast: bool) -> dict[str, int]:
-    """The only thing ``--fast`` changes: steps, image side, 1D grid points."""
+    """The only thing ``--fast`` changes: steps, image side, 1D grid points; for
+    :func:`learning_times`, the highest frequency and the most steps."""
     if fast:
-        return {"steps": 200, "image_size": 64, "n_1d": 512, "eval_every": 25}
-    return {"steps": 2000, "image_size": 128, "n_1d": 1024, "eval_every": 100}
+        return {"steps": 200, "image_size": 64, "n_1d": 512, "eval_every": 25,
+                "sine_k_max": 16, "sine_steps": 3000}
+    return {"steps": 2000, "image_size": 128, "n_1d": 1024, "eval_every": 100,
+            "sine_k_max": 32, "sine_steps": 30000}
 
 
 def psnr(prediction: torch.Tensor, target: torch.Tensor) -> float:
@@ -243,6 +263,227 @@ def fit(
     with torch.no_grad():
         prediction = model(x_all).reshape(signal.values.shape).numpy()
     return FitResult(records, prediction)
+
+
+# --------------------------------------------------------------------------------------------
+# Spectral bias measured: how the time to learn a frequency grows with the frequency
+# --------------------------------------------------------------------------------------------
+
+
+def sines_signal(n: int = 512, ks: Sequence[int] = SINE_FREQUENCIES[:8],
+                 amplitude: float | None = None) -> Signal:
+    r"""A sum of equal sinusoids on the grid of :func:`signal_1d`:
+
+    .. math:: f(x) = \tfrac12 + a\sum_k \sin(\pi k x + \phi_k), \qquad a = 0.4/K
+
+    (K terms, so that f stays in [0.1, 0.9]; fixed phases φ_k). Every k is an integer below half
+    the m = n/2 training points (the training grid's Nyquist limit), so each term is one bin of
+    that grid's discrete Fourier transform (:func:`component_amplitudes` reads it back
+    exactly).
+
+    >>> sig = sines_signal(256, (1, 4))
+    >>> [round(float(a), 6) for a in component_amplitudes(sig.values[sig.train, 0] - 0.5,
+    ...                                                    sig.coords[sig.train, 0], (1, 2, 4))]
+    [0.2, 0.0, 0.2]
+    """
+    ks = tuple(int(k) for k in ks)
+    m = n // 2
+    if n < 64 or n % 2:
+        raise ValueError(f"sines_signal: n must be an even int >= 64, got {n!r}")
+    if not ks or len(set(ks)) != len(ks) or min(ks) < 1 or max(ks) >= m // 2:
+        raise ValueError(f"sines_signal: ks must be distinct integers in 1..{m // 2 - 1} "
+                         f"(below half the {m} training points), got {ks!r}")
+    a = 0.4 / len(ks) if amplitude is None else float(amplitude)
+    x = _grid_1d(n)
+    phases = torch.rand(len(ks), generator=torch.Generator().manual_seed(1),
+                        dtype=torch.float64) * 2 * math.pi
+    f = 0.5 + a * sum(torch.sin(math.pi * k * x + ph) for k, ph in zip(ks, phases, strict=True))
+    return Signal("sines", x[:, None], f[:, None], torch.arange(n) % 2 == 0)
+
+
+def component_amplitudes(values: torch.Tensor, x: torch.Tensor, ks: Sequence[int]) -> np.ndarray:
+    r"""Amplitude :math:`|\tfrac{2}{m}\sum_i v_i e^{-i\pi k x_i}|` of each frequency k in
+    ``values`` (m,) sampled at equispaced ``x`` (m,) that span one period of length 2: the
+    magnitude of the discrete Fourier transform's bin k, exact for integer 0 < k < m/2 (an
+    amplitude-a sinusoid gives a, the other bins nothing)."""
+    v = values.detach().reshape(-1).double()
+    xs = x.reshape(-1).double()
+    k = torch.as_tensor([float(k) for k in ks], dtype=torch.float64)
+    phase = math.pi * k[:, None] * xs[None, :]
+    re, im = torch.cos(phase) @ v, torch.sin(phase) @ v
+    return (2.0 / v.numel() * torch.sqrt(re**2 + im**2)).numpy()
+
+
+@dataclass
+class LearningTimes:
+    """What :func:`learning_times` measured: for each frequency of ``ks``, ``steps`` (the first
+    step at which its residual amplitude is at most ``threshold`` times its amplitude at step 0;
+    ``None`` if it never got there) and ``relative`` (steps + 1, K): that ratio at every step.
+    ``seconds``: the training time (one torch thread)."""
+
+    ks: tuple[int, ...]
+    steps: list[int | None]
+    relative: np.ndarray
+    threshold: float
+    seed: int
+    seconds: float
+
+    def reached(self) -> tuple[list[int], list[int]]:
+        """(ks, steps) of the frequencies that reached the threshold."""
+        pairs = [(k, t) for k, t in zip(self.ks, self.steps, strict=True) if t is not None]
+        return [k for k, _ in pairs], [t for _, t in pairs]
+
+    def fits(self) -> dict[str, dict[str, float]]:
+        """:func:`growth_fits` of the frequencies that reached the threshold."""
+        return growth_fits(*self.reached())
+
+
+def learning_times(
+    fast: bool = False,
+    ks: Sequence[int] | None = None,
+    *,
+    threshold: float = 1 / math.e,
+    max_steps: int | None = None,
+    n: int | None = None,
+    seed: int = 0,
+    width: int = 128,
+    depth: int = 3,
+    lr: float = 2e-3,
+) -> LearningTimes:
+    r"""Spectral bias, measured: :func:`fit`'s network without an encoding (``MLP(x)``, same
+    width, depth, sigmoid output, full-batch Adam at the same rate, on every other grid point)
+    fits :func:`sines_signal`, and after every step the residual on the training points,
+    :math:`r = f_\theta - f`, is split into its frequencies (:func:`component_amplitudes`).
+    A frequency is *learned* at the first step where its amplitude has fallen to ``threshold``
+    of its amplitude at step 0 — by default 1/e, the time constant
+    :math:`\tau_k = 1/(\eta\lambda_k)` of :math:`r_k(t) = r_k(0)e^{-\eta\lambda_k t}` in the
+    kernel picture. Training stops when every frequency is learned, or after ``max_steps``.
+
+    Defaults: :func:`sizes`' ``n_1d`` points, the :data:`SINE_FREQUENCIES` up to ``sine_k_max``
+    and ``sine_steps`` steps at most.
+    """
+    cfg = sizes(fast)
+    n = n or cfg["n_1d"]
+    ks = tuple(ks or [k for k in SINE_FREQUENCIES if k <= cfg["sine_k_max"]])
+    max_steps = max_steps or cfg["sine_steps"]
+    if not 0 < threshold < 1:
+        raise ValueError(f"learning_times: threshold must be in (0, 1), got {threshold!r}")
+    signal = sines_signal(n, ks)
+    mask = signal.train
+    x_train = signal.coords[mask].float()
+    y_train = signal.values[mask].float()
+    with torch_threads(1):
+        torch.manual_seed(seed)
+        model = MLP(1, 1, width=width, depth=depth, out_activation="sigmoid")
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        amplitudes: list[np.ndarray] = []
+        learned = np.zeros(len(ks), dtype=bool)
+        seconds = 0.0
+        for step in range(max_steps + 1):
+            with Stopwatch() as sw:
+                opt.zero_grad(set_to_none=True)
+                pred = model(x_train)  # the residual before this step's update
+            seconds += sw.seconds
+            amplitudes.append(component_amplitudes(pred - y_train, x_train, ks))
+            if step:
+                learned |= amplitudes[-1] <= threshold * amplitudes[0]
+            if learned.all() or step == max_steps:
+                break
+            with Stopwatch() as sw:
+                loss = torch.mean((pred - y_train) ** 2)
+                loss.backward()
+                opt.step()
+            seconds += sw.seconds
+    relative = np.asarray(amplitudes) / amplitudes[0]
+    steps: list[int | None] = []
+    for j in range(len(ks)):
+        below = np.flatnonzero(relative[:, j] <= threshold)
+        steps.append(int(below[0]) if below.size else None)
+    return LearningTimes(ks, steps, relative, threshold, seed, seconds)
+
+
+def growth_fits(ks: Sequence[float], steps: Sequence[float]) -> dict[str, dict[str, float]]:
+    r"""Two least-squares lines through :math:`\ln t_k` (t: the steps to learn frequency k):
+
+    - ``power``: :math:`\ln t = \ln C + p \ln k`, i.e. :math:`t = C k^p` (``exponent`` p);
+    - ``exponential``: :math:`\ln t = \ln C + b k`, i.e. :math:`t = C e^{bk}` (``rate`` b);
+
+    each with ``rms``, the root-mean-square residual of :math:`\ln t` (the same number of
+    parameters in both, so the smaller rms is the better description).
+
+    >>> fits = growth_fits([1, 2, 4, 8], [3, 12, 48, 192])  # t = 3 k^2
+    >>> round(fits["power"]["exponent"], 6), round(fits["power"]["rms"], 6)
+    (2.0, 0.0)
+    >>> fits["exponential"]["rms"] > 0.1
+    True
+    """
+    k = np.asarray(ks, dtype=float)
+    t = np.asarray(steps, dtype=float)
+    if k.shape != t.shape or k.size < 3:
+        raise ValueError(f"growth_fits: need at least 3 (k, steps) pairs, got {k.size} and "
+                         f"{t.size}")
+    if (k <= 0).any() or (t <= 0).any():
+        raise ValueError("growth_fits: frequencies and steps must be > 0")
+    log_t = np.log(t)
+    out = {}
+    for name, xs, key in (("power", np.log(k), "exponent"), ("exponential", k, "rate")):
+        slope, intercept = np.polyfit(xs, log_t, 1)
+        resid = log_t - (intercept + slope * xs)
+        out[name] = {key: float(slope), "log_prefactor": float(intercept),
+                     "rms": float(np.sqrt(np.mean(resid**2)))}
+    return out
+
+
+def plot_learning_times(results: Sequence[LearningTimes], path: str | Path | None = None):
+    """Left: the relative residual amplitude of each frequency against steps (the first
+    result), with the threshold. Right: the steps to learn each frequency against k, log–log,
+    for every result (seed), with its power-law fit (solid) and exponential fit (dashed)."""
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.2))
+    first = results[0]
+    cmap = plt.get_cmap("viridis")
+    steps = np.arange(first.relative.shape[0])
+    for j, k in enumerate(first.ks):
+        left.plot(steps[1:], first.relative[1:, j], color=cmap(j / max(1, len(first.ks) - 1)),
+                  lw=1.2, label=f"k = {k}")
+    level = "1/e" if math.isclose(first.threshold, 1 / math.e) else f"{first.threshold:.3g}"
+    left.axhline(first.threshold, color="k", ls=":", lw=1, label=f"threshold {level}")
+    left.set_xscale("log")
+    left.set_yscale("log")
+    left.set_xlabel("training steps [count]")
+    left.set_ylabel("residual amplitude / initial [dimensionless]")
+    left.set_title(f"each frequency's residual (no encoding, seed {first.seed})", fontsize=10)
+    left.grid(True, which="both", alpha=0.3)
+    left.legend(fontsize=7, ncol=2)
+    for i, res in enumerate(results):
+        ks, ts = res.reached()
+        color = f"C{i}"
+        right.plot(ks, ts, "o", color=color, label=f"seed {res.seed}")
+        if len(ks) >= 3:
+            fits = res.fits()
+            kk = np.geomspace(min(ks), max(ks), 100)
+            power, expo = fits["power"], fits["exponential"]
+            right.plot(kk, np.exp(power["log_prefactor"]) * kk ** power["exponent"], "-",
+                       color=color, lw=1,
+                       label=f"$C k^p$, p = {power['exponent']:.2f} (rms {power['rms']:.2f})")
+            right.plot(kk, np.exp(expo["log_prefactor"] + expo["rate"] * kk), "--", color=color,
+                       lw=1, label=f"$C e^{{bk}}$ (rms {expo['rms']:.2f})")
+    right.set_xscale("log")
+    right.set_yscale("log")
+    right.set_xticks(list(first.ks), [str(k) for k in first.ks])
+    right.xaxis.set_minor_locator(plt.NullLocator())
+    right.set_xlabel("frequency k of sin(πkx) [periods on the interval]")
+    right.set_ylabel("steps to learn it [count]")
+    right.set_title("time to learn a frequency", fontsize=10)
+    right.grid(True, which="both", alpha=0.3)
+    right.legend(fontsize=7)
+    fig.suptitle("Spectral bias measured: an MLP without encoding fitting a sum of sinusoids")
+    fig.tight_layout()
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+    return fig
 
 
 def run(
