@@ -205,6 +205,9 @@ FIG2_MODELS: dict[str, tuple[str, dict, dict]] = {
     "hash T=2^14": ("ngp", _fig2_hash(14), {"lr": GRID_LR}),
     "hash T=2^19": ("ngp", _fig2_hash(19), {"lr": GRID_LR}),
 }
+#: What FAST mode trains of Fig. 2: all but the largest table, whose 9 M parameters the CPU
+#: zeroes and updates every step (the full-size record has every field).
+FIG2_FAST_MODELS = {k: v for k, v in FIG2_MODELS.items() if k != "hash T=2^19"}
 #: Fig. 2's two fields of similar parameter counts whose training times the paper compares.
 FIG2_PAIR = ("frequency + MLP", "hash T=2^14")
 #: Seeds of the Fig. 2 runs (each trains every field; means and spreads are over these).
@@ -215,11 +218,13 @@ FIG2_SEEDS = (0, 1, 2)
 #: makes evaluations as costly as steps.
 FIT_VIEWS, FIT_EVAL_PIXELS = 4, 1024
 
-#: Field evaluations per step of the fits (``--batch-samples``, see :func:`fit_config`); Fig. 2
-#: takes a quarter of that in FAST mode, where the frequency field's large MLP would take most
-#: of CI's minutes.
-FIT_SAMPLES, FAST_SAMPLES = 2**14, 2**12
-#: Steps of the fits in FAST mode (the full runs: Fig. 2 600, Chapter 5 500, log2 T 400).
+#: Field evaluations per step of the fits (``--batch-samples``, see :func:`fit_config`). In FAST
+#: mode Fig. 2 and the table sizes, trained once per seed, take an eighth of that and
+#: :data:`FIG2_FAST_STEPS` steps: the frequency field's large MLP would take most of CI's
+#: minutes.
+FIT_SAMPLES, FAST_SAMPLES = 2**14, 2**11
+FIG2_FAST_STEPS = 60
+#: Steps of the fits in FAST mode (the full runs: Fig. 2 and log2 T 400, Chapter 5 500).
 FAST_STEPS = 120
 
 
@@ -320,7 +325,8 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] 
                eval_views: int = FIT_VIEWS, pair: tuple[str, str] = FIG2_PAIR,
                runs: dict | None = None) -> list[dict]:
     """Fig. 2 on the built-in ``shapes`` scene: each of ``models`` (default
-    :data:`FIG2_MODELS`) trained by the trainer with ``nerf-edu train``'s settings
+    :data:`FIG2_MODELS`, :data:`FIG2_FAST_MODELS` in FAST mode) trained by the trainer with
+    ``nerf-edu train``'s settings
     (:func:`fit_config`), interleaved, for the same number of steps, once per seed in
     ``seeds`` (default :data:`FIG2_SEEDS`); every evaluation scores ``eval_views`` held-out
     views. Records: every evaluation (``kind="fit"``, with ``seed``), then per seed one
@@ -339,8 +345,8 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] 
     ``runs``, a dict, receives the trained :class:`~nerf_edu.train.Training` of each model
     (of the last seed), e.g. to render them."""
     data = fit_scene(fast, scene_size)
-    steps = steps or (FAST_STEPS if fast else 600)
-    models = models or FIG2_MODELS
+    steps = steps or (FIG2_FAST_STEPS if fast else 400)
+    models = models or (FIG2_FAST_MODELS if fast else FIG2_MODELS)
     seeds = FIG2_SEEDS if seeds is None else seeds
     reference = pair[0]
     fits, summaries = [], []
@@ -348,6 +354,7 @@ def bench_fig2(fast: bool = False, models: Mapping[str, tuple[str, dict, dict]] 
         configs = {name: fit_config(model, field, steps=steps, fast=fast,
                                     scene_size=scene_size or (32 if fast else 64), seed=seed,
                                     eval_views=eval_views,
+                                    eval_every=max(1, steps // (2 if fast else 8)),
                                     eval_pixels=FIT_EVAL_PIXELS // (4 if fast else 1),
                                     **{"batch_samples": FAST_SAMPLES if fast else FIT_SAMPLES,
                                        **options})
@@ -464,15 +471,16 @@ def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None, s
     :data:`HASH_FIELD` at equal steps (``kind="log2t"``, last evaluation of each), once per
     seed in ``seeds`` (default :data:`FIG2_SEEDS`), ``eval_views`` held-out views each."""
     data = fit_scene(fast)
-    steps = steps or (FAST_STEPS if fast else 400)
-    log2_sizes = log2_sizes or ((14, 18, 22) if fast else (14, 16, 18, 20, 22))
+    steps = steps or (FIG2_FAST_STEPS if fast else 400)
+    log2_sizes = log2_sizes or (14, 18, 22)
     model, field, options = HASH_FIELD
     out = []
     for seed in FIG2_SEEDS if seeds is None else seeds:
         configs = {f"hash T=2^{log2}": fit_config(
             model, {**field, "encoding": {**field["encoding"], "log2_hashmap_size": log2}},
             steps=steps, fast=fast, eval_every=steps, seed=seed, eval_views=eval_views,
-            **options) for log2 in log2_sizes}
+            **{"batch_samples": FAST_SAMPLES if fast else FIT_SAMPLES, **options})
+            for log2 in log2_sizes}
         records, runs = fit_interleaved(configs, data, desc=f"log2 T, seed {seed} (interleaved)")
         out += [{**rec, "kind": "log2t", "seed": seed, "log2_hashmap_size": log2,
                  "table_params": runs[rec["method"]].fields["field"].encoding.n_params(),
@@ -489,7 +497,7 @@ def bench_log2t(fast: bool = False, log2_sizes=None, steps: int | None = None, s
 def run(fast: bool = False) -> Report:
     report = Report("grids")
     report.extend(bench_encoding_speed(n_points=2**14 if fast else 2**17,
-                                       repeats=2 if fast else 5))
+                                       repeats=2 if fast else 3))
     report.extend(bench_collisions((14, 18, 22) if fast else (14, 16, 18, 20, 22),
                                    n_points=2**14 if fast else 2**17))
     report.extend(bench_memory())
