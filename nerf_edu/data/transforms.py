@@ -8,7 +8,9 @@ Two forms share one loader:
 * **instant-ngp / nerfstudio** (real captures such as ``fox``): pinhole intrinsics ``fl_x fl_y cx
   cy``, image size ``w h``, OpenCV distortion ``k1 k2 p1 p2`` (undistorted into the rays, see
   :mod:`nerf_edu.data.distortion`), ``aabb_scale``, ``file_path`` *with* extension; nerfstudio
-  lets each frame override the camera keys. One file; a deterministic holdout makes the splits.
+  lets each frame override the camera keys. One file; its ``train_filenames`` /
+  ``val_filenames`` / ``test_filenames`` lists (nerfstudio's) make the splits when present,
+  else a deterministic holdout.
 
 Camera-to-world matrices are in the OpenGL convention (camera looks down −z, +y up), as both
 forms write them. Every problem is a one-line :class:`~nerf_edu.data.errors.DatasetError`
@@ -479,6 +481,66 @@ def holdout_split(n: int, every: int = 8) -> dict[str, list[int]]:
     return {"train": [i for i in range(n) if i not in held], "val": val, "test": test}
 
 
+#: nerfstudio's held-out views in one transforms.json: top-level lists of file paths.
+SPLIT_LISTS = {s: f"{s}_filenames" for s in SPLITS}
+
+
+def _listed_split(data: dict, path: Path, root: Path, frames: list[_Frame],
+                  lost: list[str]) -> dict[str, list[int]] | None:
+    """The splits that ``train_filenames``, ``val_filenames`` and ``test_filenames`` name (as
+    nerfstudio writes them: file paths relative to the dataset folder), as positions in
+    ``frames``; None when the file has none of these lists (the holdout split then applies).
+    A frame in no list is left out; with only one of the val and test lists, both splits are
+    that list; a listed frame whose image is missing is skipped (it is in ``lost``)."""
+    listed = {s: data[k] for s, k in SPLIT_LISTS.items() if k in data}
+    if not listed:
+        return None
+    if "train" not in listed or len(listed) < 2:
+        given = ", ".join(SPLIT_LISTS[s] for s in listed)
+        raise DatasetError(f"{path}: {given}: held-out views are listed without "
+                           f"{'train_filenames' if 'train' not in listed else 'val_filenames'}; "
+                           "list train_filenames and val_filenames or test_filenames (or "
+                           "remove the lists to hold out every 8th frame)")
+    for s, names in listed.items():
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise DatasetError(f"{where(path, SPLIT_LISTS[s])}: expected a list of file paths, "
+                               f"got {names!r:.40}; write e.g. [\"images/0001.jpg\"]")
+
+    def key(name: str) -> Path:
+        return (root / name).resolve()
+
+    position = {}
+    for i, fr in enumerate(frames):  # Blender form: file paths written without extension
+        position.setdefault(fr.image, i)
+        position.setdefault(fr.image.with_suffix(""), i)
+    absent = {key(name) for name in lost}
+    splits: dict[str, list[int]] = {}
+    for s, names in listed.items():
+        idx = []
+        for j, name in enumerate(names):
+            k = key(name)
+            if k in position:
+                idx.append(position[k])
+            elif k not in absent:
+                raise DatasetError(f"{where(path, f'{SPLIT_LISTS[s]}[{j}]')}: '{name}' is no "
+                                   "frame's file_path; list the file_path of a frame (relative "
+                                   "to the dataset folder) or remove the entry")
+        if not idx:
+            raise DatasetError(f"{where(path, SPLIT_LISTS[s])}: no frame listed there has an "
+                               "image; list at least one frame whose image exists")
+        splits[s] = list(dict.fromkeys(idx))
+    splits.setdefault("val", splits.get("test"))
+    splits.setdefault("test", splits.get("val"))
+    trained = set(splits["train"])
+    for s in ("val", "test"):
+        both = [frames[i].image.name for i in splits[s] if i in trained]
+        if both:
+            raise DatasetError(f"{where(path, SPLIT_LISTS[s])}: {len(both)} frame(s) also in "
+                               f"train_filenames (e.g. {both[0]}); a held-out view must not be "
+                               "trained on: remove them from one of the lists")
+    return {s: splits[s] for s in SPLITS}
+
+
 def _form(data: dict, path: Path) -> str:
     if "fl_x" in data or any(isinstance(f, dict) and "fl_x" in f for f in data["frames"]):
         return "ngp"
@@ -530,7 +592,9 @@ def load_transforms(
     """Load a transforms.json dataset (Blender or instant-ngp/nerfstudio form) from ``root``.
 
     root: a folder with ``transforms_{train,val,test}.json`` (used when present) or
-    ``transforms.json`` (split by :func:`holdout_split`), or the path of a transforms file.
+    ``transforms.json`` (split by its ``train_filenames`` / ``val_filenames`` /
+    ``test_filenames`` lists when it has them, else by :func:`holdout_split`), or the path of a
+    transforms file.
     downscale: integer-like factor ≥ 1; images are area-averaged and intrinsics scaled.
     background: 'white', 'black' or (r, g, b) for compositing RGBA images.
     strict: make frames whose image is missing an error instead of one warning.
@@ -594,7 +658,9 @@ def load_transforms(
                 f"{path}: frames: only {len(frames)} frame(s) with images{absent(lost)}; need "
                 "at least 3 to hold out validation and test views: add images"
             )
-        groups = holdout_split(len(frames), holdout_every)
+        groups = _listed_split(first[0], path, root, frames, lost)
+        if groups is None:
+            groups = holdout_split(len(frames), holdout_every)
         chosen = {s: (path, [frames[i] for i in idx]) for s, idx in groups.items()}
     else:
         chosen = {s: (path, frames) for s, (path, _, frames, _) in parsed.items()}
