@@ -175,14 +175,22 @@ class FrameStore:
         alpha = torch.from_numpy(frame.alpha.reshape(-1)[idx]).to(self.device).float() / 255
         return colour, alpha
 
-    def march(self, j: int, pixels: Tensor, jitter: Tensor | None = None) -> RaySamples:
-        """Samples of frame ``j``'s rays through pixel indices ``pixels`` (R,) (centres)."""
+    def march(self, j: int, pixels: Tensor, jitter: Tensor | None = None,
+              camera: tuple | None = None) -> RaySamples:
+        """Samples of frame ``j``'s rays through pixel indices ``pixels`` (R,) (centres).
+        ``camera``: ``(c2w, intrinsics)`` of another camera (OpenGL camera-to-world (4, 4),
+        an :class:`~nerf_edu.render.Intrinsics`; pixel indices y·w + x of its image) to march
+        instead of the frame's own — frame ``j`` still gives the mesh and its band."""
         geo = self.geometry(j)
         t0 = time.perf_counter()
-        w = self.intrinsics.w
+        if camera is None:
+            intrinsics, c2w = self.intrinsics, self.frames.c2w[j]
+        else:
+            c2w, intrinsics = np.asarray(camera[0], dtype=np.float64), camera[1]
+        w = intrinsics.w
         xy = torch.stack([pixels % w, torch.div(pixels, w, rounding_mode="floor")], -1)
-        c2w = torch.as_tensor(self.frames.c2w[j], dtype=torch.float64, device=self.device)
-        o, d = pixel_rays(self.intrinsics, c2w, xy.to(self.device))
+        c2w = torch.as_tensor(c2w, dtype=torch.float64, device=self.device)
+        o, d = pixel_rays(intrinsics, c2w, xy.to(self.device))
         s = march_rays(o, d, geo.index, geo.grid, geo.vertices, self.triangles,
                        self.canonical, n_samples=self.n_samples, threshold=self.threshold,
                        jitter=jitter, occlusion=self.occlusion, deformation=self.deformation,

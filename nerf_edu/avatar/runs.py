@@ -143,11 +143,13 @@ def is_avatar_run(run_dir: str | Path) -> bool:
 
 
 def main_job(options: dict | None = None, *, out: str | Path | None = None,
-             resume: bool = False, log=print, show_progress: bool = True) -> AvatarResult:
+             resume: bool = False, log=print, show_progress: bool = True,
+             on_start=None) -> AvatarResult:
     """`nerf-edu train` for avatars: build the :class:`AvatarConfig` from ``options`` (the
     given command-line options, on top of ``RUN/config.json`` when resuming), train, then
     write the test-frame renders (PNGs + GIF) into ``RUN/renders/test``. ``out`` defaults to
-    ``runs/avatar`` (built-in head) or ``runs/NAME`` (``options["data"]``)."""
+    ``runs/avatar`` (built-in head) or ``runs/NAME`` (``options["data"]``); ``on_start``: see
+    :func:`~nerf_edu.avatar.train.train_avatar`."""
     options = dict(options or {})
     if options.get("data") is not None:
         options["data"] = str(Path(options["data"]).resolve())
@@ -161,7 +163,8 @@ def main_job(options: dict | None = None, *, out: str | Path | None = None,
         options.update(max_seconds=DATA_SECONDS, steps=10**9)  # a capture: the time decides
     config = AvatarConfig.from_dict({**base, **options})
     log(f"AvatarConfig({', '.join(f'{k}={v!r}' for k, v in config.to_dict().items())})")
-    result = train_avatar(config, out=run, resume=resume, log=log, show_progress=show_progress)
+    result = train_avatar(config, out=run, resume=resume, log=log, show_progress=show_progress,
+                          on_start=on_start)
     paths = result.renders or render_avatar_run(run, device=config.device,
                                                 show_progress=show_progress)
     final = result.final

@@ -178,20 +178,27 @@ def build_field(config: AvatarConfig, data: AvatarData) -> AvatarField:
 
 @torch.no_grad()
 def render_frame(field: AvatarField, store: FrameStore, j: int, background: float = 1.0,
-                 chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:
+                 chunk: int = 8192, camera: tuple | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Image (H, W, 3) and opacity (H, W) of frame ``j`` of ``store``, rays at pixel centres
     and samples at segment midpoints; pixels whose rays cannot reach the mesh's band show the
-    background without a query."""
-    k = store.intrinsics
+    background without a query. ``camera``: ``(c2w, intrinsics)`` of another camera to see
+    frame ``j`` (its mesh pose and expression) from, instead of the frame's own (the
+    viewer)."""
+    if camera is None:
+        k = store.intrinsics
+        x0, y0, x1, y1 = store.geometry(j).pixels
+    else:
+        k = camera[1]
+        x0, y0, x1, y1 = store.geometry(j).grid.pixel_box(k, camera[0])
     image = torch.full((k.h * k.w, 3), float(background), device=store.device)
     opacity = torch.zeros(k.h * k.w, device=store.device)
-    x0, y0, x1, y1 = store.geometry(j).pixels
     ys, xs = torch.meshgrid(torch.arange(y0, y1), torch.arange(x0, x1), indexing="ij")
     pixels = (ys * k.w + xs).reshape(-1).to(store.device)
     expression = torch.from_numpy(store.frames.frame(j).expression).to(store.device)
     for s in range(0, len(pixels), chunk):
         pix = pixels[s: s + chunk]
-        samples = store.march(j, pix)
+        samples = store.march(j, pix, camera=camera)
         out = render_samples(field, samples, expression, background)
         image[pix] = out.rgb
         opacity[pix] = out.opacity
@@ -499,17 +506,20 @@ class AvatarTraining(StepRun):
 
 def train_avatar(config: AvatarConfig, *, out: str | Path | None = None, resume: bool = False,
                  data: AvatarData | None = None, show_progress: bool = True, log=None,
-                 until: int | None = None) -> AvatarResult:
+                 until: int | None = None, on_start=None) -> AvatarResult:
     """Train ``config`` (see the module docstring; every step of an :class:`AvatarTraining`)
     and return an :class:`AvatarResult`.
 
     out: run folder (None keeps nothing on disk); resume: continue from its newest checkpoint
     (bit-identical on the CPU); data: an :class:`AvatarData` to reuse (``result.data`` of a
     run on the same frames: its frames are already read); log: called with one line per
-    evaluation; until: stop after this step as if interrupted.
+    evaluation; until: stop after this step as if interrupted; on_start: called with the
+    :class:`AvatarTraining` before its first step (``train --view`` attaches its viewer).
     """
     run = AvatarTraining(config, out=out, resume=resume, data=data,
                          show_progress=show_progress, log=log, until=until)
+    if on_start is not None:
+        on_start(run)
     for _ in run.steps(show_progress):
         pass
     run.close()

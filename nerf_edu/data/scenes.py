@@ -25,6 +25,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,6 +38,7 @@ __all__ = [
     "ensure_scene",
     "look_at",
     "render_view",
+    "sample_surface",
     "scene_cache_dir",
     "write_scene",
 ]
@@ -54,7 +56,7 @@ class Sphere:
     center: tuple[float, float, float]
     radius: float
     color: tuple[float, float, float]
-    pattern: str = "plain"  # plain | stripes | checker
+    pattern: str = "plain"  # plain | stripes | checker | noise
     frequency: float = 6.0
 
 
@@ -124,11 +126,32 @@ def _hit_box(o: np.ndarray, d: np.ndarray, b: Box):
     return t, normal
 
 
+#: The waves of the "noise" pattern: fixed random directions over four octaves (wave number
+#: 1, 2, 4, 8 times the shape's frequency), amplitudes falling as 1/sqrt(octave), random phases.
+_NOISE_RNG = np.random.default_rng(20240607)
+_NOISE_WAVES = (_NOISE_RNG.normal(size=(32, 3))
+                / np.linalg.norm(_NOISE_RNG.normal(size=(32, 3)), axis=1, keepdims=True)
+                * (2.0 ** (np.arange(32) % 4))[:, None])
+_NOISE_AMPLITUDES = 1.0 / np.sqrt(2.0 ** (np.arange(32) % 4))
+_NOISE_PHASES = _NOISE_RNG.uniform(0, 2 * math.pi, 32)
+
+
+def _noise(q: np.ndarray, k: float) -> np.ndarray:
+    """A smooth, non-repeating brightness in [0.2, 1] at points q (R, 3): a sum of plane waves
+    (a texture rich in blobs and corners at every scale, for feature detectors such as SIFT)."""
+    v = np.sin(k * q @ _NOISE_WAVES.T + _NOISE_PHASES) @ _NOISE_AMPLITUDES
+    v /= np.sqrt(0.5 * np.sum(_NOISE_AMPLITUDES**2))  # unit variance
+    return 0.2 + 0.8 / (1.0 + np.exp(-2.0 * v))
+
+
 def _texture(shape, p: np.ndarray) -> np.ndarray:
-    """Albedo (R, 3) at surface points p: the shape's colour, darkened in a pattern."""
+    """Albedo (R, 3) at surface points p: the shape's colour, darkened in a pattern (the
+    "noise" pattern: continuously, see :func:`_noise`)."""
     color = np.asarray(shape.color)
     q = p - np.asarray(shape.center)
     k = shape.frequency
+    if shape.pattern == "noise":
+        return color * _noise(q, k)[:, None]
     if shape.pattern == "stripes":
         lat = np.arcsin(np.clip(q[:, 2] / np.linalg.norm(q, axis=1).clip(1e-12), -1, 1))
         dark = np.sin(k * 2 * lat) > 0
@@ -153,6 +176,93 @@ def _shade(o: np.ndarray, d: np.ndarray, shapes) -> tuple[np.ndarray, np.ndarray
         rgb[closer] = _texture(shape, p) * (AMBIENT + (1 - AMBIENT) * lambert)[:, None]
         best_t[closer] = t[closer]
     return rgb, np.isfinite(best_t).astype(np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# The true surface (what a mesh of a trained field is measured against)
+# --------------------------------------------------------------------------------------------
+
+
+class SurfaceSamples(NamedTuple):
+    """Points on a scene's surface with their outward unit normals and the colour the views
+    show there (albedo under the scene's Lambertian light; it does not depend on the view)."""
+
+    points: np.ndarray  #: (n, 3) float64
+    normals: np.ndarray  #: (n, 3) float64
+    colors: np.ndarray  #: (n, 3) float64 in [0, 1]
+
+
+def _area(shape) -> float:
+    if isinstance(shape, Sphere):
+        return 4 * math.pi * shape.radius**2
+    hx, hy, hz = shape.half
+    return 8 * (hx * hy + hy * hz + hx * hz)
+
+
+def _on_shape(shape, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n uniform points on one shape's boundary and their outward normals."""
+    c = np.asarray(shape.center, dtype=np.float64)
+    if isinstance(shape, Sphere):
+        normal = rng.standard_normal((n, 3))
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        return c + shape.radius * normal, normal
+    half = np.asarray(shape.half, dtype=np.float64)
+    face_area = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
+    axis = rng.choice(3, size=n, p=face_area / face_area.sum())  # each axis: two faces
+    sign = rng.choice((-1.0, 1.0), size=n)
+    q = rng.uniform(-1.0, 1.0, (n, 3))
+    q[np.arange(n), axis] = sign
+    normal = np.zeros((n, 3))
+    normal[np.arange(n), axis] = sign
+    return c + q * half, normal
+
+
+def _inside(shape, p: np.ndarray) -> np.ndarray:
+    """Points strictly inside a shape (its boundary excluded)."""
+    q = p - np.asarray(shape.center, dtype=np.float64)
+    if isinstance(shape, Sphere):
+        return np.einsum("ij,ij->i", q, q) < shape.radius**2 * (1 - 1e-9)
+    return (np.abs(q) < np.asarray(shape.half) * (1 - 1e-9)).all(axis=1)
+
+
+def sample_surface(shapes, n: int, seed: int = 0) -> SurfaceSamples:
+    """``n`` points spread uniformly by area over the surface of the union of ``shapes`` (a
+    scene's spheres and boxes): each shape's boundary is sampled in proportion to its area and
+    points inside another shape (hidden, not surface) are dropped and drawn again.
+
+    >>> s = sample_surface(SCENES["sphere"].shapes, 1000)
+    >>> bool(np.allclose(np.linalg.norm(s.points, axis=1), 0.8)), s.colors.shape
+    (True, (1000, 3))
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"sample_surface: n must be a positive integer, got {n!r}")
+    shapes = tuple(shapes)
+    if not shapes:
+        raise ValueError("sample_surface: no shapes")
+    rng = np.random.default_rng(seed)
+    areas = np.array([_area(s) for s in shapes])
+    points, normals, colors, have = [], [], [], 0
+    while have < n:
+        before = have
+        counts = rng.multinomial(max(n - have, 64), areas / areas.sum())
+        for i, (shape, m) in enumerate(zip(shapes, counts, strict=True)):
+            if not m:
+                continue
+            p, normal = _on_shape(shape, int(m), rng)
+            hidden = np.zeros(len(p), dtype=bool)
+            for j, other in enumerate(shapes):
+                if j != i:
+                    hidden |= _inside(other, p)
+            p, normal = p[~hidden], normal[~hidden]
+            lambert = np.clip(normal @ LIGHT, 0.0, 1.0)
+            points.append(p)
+            normals.append(normal)
+            colors.append(_texture(shape, p) * (AMBIENT + (1 - AMBIENT) * lambert)[:, None])
+            have += len(p)
+        if have == before:  # a round of draws all hidden: the shapes have no outer surface
+            raise ValueError("sample_surface: every point drawn lies inside another shape")
+    pick = rng.permutation(have)[:n]
+    return SurfaceSamples(*(np.concatenate(x)[pick] for x in (points, normals, colors)))
 
 
 # --------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ step each in turn, so that its figures come from the trainer's own code and sett
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +58,11 @@ class StepRun:
     history: list[dict]
     step_count: int
     checkpoints: Path | None
+    #: held around each step when set (``train --view``: the viewer's renders wait for it, and
+    #: a step waits for a render in progress), then ``on_step(step)`` is called; a run without
+    #: them steps exactly as before
+    step_lock: contextlib.AbstractContextManager | None = None
+    on_step: Callable[[Step], None] | None = None
 
     @property
     def finished(self) -> bool:
@@ -86,7 +91,10 @@ class StepRun:
                           disable=not show_progress) as bar:
                 while not self.finished and (self.until is None
                                              or self.step_count < self.until):
-                    step = self.step()
+                    with self.step_lock or contextlib.nullcontext():
+                        step = self.step()
+                    if self.on_step is not None:
+                        self.on_step(step)
                     bar.update(1)
                     if step.evaluation is not None:
                         bar.set_postfix(psnr=f"{step.evaluation['psnr']:.2f}")
