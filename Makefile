@@ -15,11 +15,23 @@ $(BIN)/.installed: pyproject.toml
 	# dependency in pyproject.toml is already satisfied and no multi-GB CUDA build is pulled.
 	if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
 	    $(BIN)/python -m pip install -q torch && \
-	    $(BIN)/python -m pip install -q -e ".[test,book,track,cuda]"; \
+	    $(BIN)/python -m pip install -q -e ".[test,book,track,capture,cuda]"; \
 	else \
 	    ( $(BIN)/python -m pip install -q torch==2.13.0 || \
 	      $(BIN)/python -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu ) && \
-	    $(BIN)/python -m pip install -q -e ".[test,book,track]"; \
+	    $(BIN)/python -m pip install -q -e ".[test,book,track,capture]"; \
+	fi
+	# The viewer's browser test drives a headless Chromium (tests/test_view_browser.py). Where it
+	# is missing and Debian's apt can install it (as root), install it; elsewhere say how.
+	if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then \
+	    if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	        DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+	        { apt-get update -q >/dev/null 2>&1 && \
+	          DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; } || \
+	        echo "warning: could not install chromium; the viewer's browser test will be skipped"; \
+	    else \
+	        echo "note: install Chromium (e.g. apt-get install chromium) for the viewer's browser test"; \
+	    fi; \
 	fi
 	# Compile the fused CPU kernels now rather than on first use (about 40 s; without a C++
 	# compiler this prints one warning and everything runs on the pure-torch reference).

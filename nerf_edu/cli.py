@@ -205,14 +205,30 @@ def _cmd_train_avatar(args: argparse.Namespace) -> int:
         options["data"] = args.data
     if args.allow_outside_paths:
         options["allow_outside_paths"] = True
+    viewers = []  # `--view`: the viewer the trainer starts with (view_training)
+    on_start = None
+    if args.view:
+        from nerf_edu.view.viewer import view_training
+
+        def on_start(run) -> None:
+            viewers.append(view_training(run, host=args.view_host, port=args.view_port))
     try:
-        main_job(options, out=args.out, resume=args.resume)
+        try:
+            main_job(options, out=args.out, resume=args.resume, on_start=on_start)
+        except BaseException:
+            for viewer in viewers:
+                viewer.close()
+            raise
     except _user_errors() as err:
         raise UserError(str(err)) from None
     except ValueError as err:  # an option with an unusable value (AvatarConfig validation)
         name, _, rest = str(err).partition(":")
         flag = f"--{name.replace('_', '-')}" if name in options else name
         raise UserError(f"{flag}:{rest}") from None
+    if viewers:
+        from nerf_edu.view.viewer import keep_serving
+
+        keep_serving(viewers[0])
     return 0
 
 
@@ -251,14 +267,36 @@ def _cmd_train(args: argparse.Namespace) -> int:
         message = f"--{name.replace('_', '-')}:{rest}" if name in given else str(err)
         raise UserError(message) from None
     print(config)
+    viewer = None
     try:
-        result = train(config, out=out, resume=args.resume, log=print)
+        if args.view:  # the viewer in this process, on the fields being trained
+            from nerf_edu.view.viewer import train_with_viewer
+
+            result, viewer = train_with_viewer(config, out=out, resume=args.resume, log=print,
+                                               host=args.view_host, port=args.view_port)
+        else:
+            result = train(config, out=out, resume=args.resume, log=print)
     except _user_errors() as err:
         raise UserError(str(err)) from None
     final = result.final
     if final:
         print(f"{out}: step {final['step']}, val PSNR {final['psnr']:.2f} dB, "
               f"SSIM {final['ssim']:.3f}, {final['seconds']:.1f} s of training")
+    if viewer is not None:
+        from nerf_edu.view.viewer import keep_serving
+
+        keep_serving(viewer)
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from nerf_edu.view.viewer import view_run
+
+    _one_line_warnings()
+    try:
+        view_run(args.run, host=args.host, port=args.port, device=args.device)
+    except _user_errors() as err:
+        raise UserError(str(err)) from None
     return 0
 
 
@@ -289,6 +327,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from nerf_edu.train import render_run
 
     _one_line_warnings()
+    if args.path is not None:
+        return _cmd_render_path(args)
+    given = [flag for dest, flag in _PATH_FLAGS.items() if getattr(args, dest) is not None]
+    if given:
+        raise UserError(f"{given[0]}: only for camera-path videos; add --path orbit or --path "
+                        "spiral (or drop it to render the held-out views)")
     if is_avatar_run(args.run):
         try:
             paths = render_avatar_run(args.run, reenact=args.reenact, out=args.out,
@@ -307,6 +351,117 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+#: `nerf-edu render` options of camera-path videos only (dest -> flag).
+_PATH_FLAGS = {"seconds": "--seconds", "fps": "--fps", "size": "--size",
+               "downscale": "--downscale"}
+#: Camera-path video defaults: seconds and frames per second.
+_VIDEO_SECONDS, _VIDEO_FPS = 4.0, 24.0
+
+
+def _video_size(text: str) -> tuple[int, int]:
+    """``--size WxH``: two positive even whole numbers (H.264's 4:2:0 colour needs even)."""
+    import re
+
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a size WxH; write e.g. 320x240")
+    w, h = int(m[1]), int(m[2])
+    if w < 2 or h < 2 or w % 2 or h % 2:
+        even = f"{max(2, w // 2 * 2)}x{max(2, h // 2 * 2)}"
+        raise argparse.ArgumentTypeError(f"'{text}': an H.264 video needs even widths and "
+                                         f"heights of at least 2 pixels; use e.g. {even}")
+    return w, h
+
+
+def _cmd_render_path(args: argparse.Namespace) -> int:
+    """`nerf-edu render RUN --path orbit|spiral`: a camera-path video (nerf_edu.view.paths);
+    an avatar run plays its test frames along the path."""
+    from nerf_edu.view.paths import frame_count, render_path_video
+    from nerf_edu.view.scene import open_scene
+
+    if args.reenact is not None:
+        raise UserError("--reenact: a camera-path video plays the run's own test frames; drop "
+                        "--reenact with --path (or drop --path to reenact)")
+    if args.size is not None and args.downscale is not None:
+        raise UserError("--size and --downscale: pass one of them (--size WxH sets the "
+                        "pixels, --downscale D shrinks the training camera D times)")
+    if args.downscale is not None and not (math.isfinite(args.downscale) and
+                                           args.downscale >= 1):
+        raise UserError(f"--downscale: must be a number >= 1, got {args.downscale}; use e.g. 2")
+    seconds = _VIDEO_SECONDS if args.seconds is None else args.seconds
+    fps = _VIDEO_FPS if args.fps is None else args.fps
+    for flag, value in (("--seconds", seconds), ("--fps", fps)):
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"{flag}: must be a positive number, got {value}; use e.g. "
+                            f"{ {'--seconds': 4, '--fps': 24}[flag] }")
+    try:
+        n = frame_count(seconds, fps)
+    except ValueError as err:
+        raise UserError(f"--seconds: {err}") from None
+    out = Path(args.out) if args.out else Path(args.run) / "renders" / f"{args.path}.mp4"
+    if out.suffix.lower() != ".mp4":
+        raise UserError(f"--out: '{out}' is not an .mp4 file; with --path pass the video to "
+                        "write, e.g. --out orbit.mp4")
+    if out.exists():
+        raise UserError(f"--out: '{out}' exists and a video is never overwritten; delete it "
+                        "or pass another --out FILE.mp4")
+    try:
+        scene = open_scene(args.run, device=args.device)
+    except _user_errors() as err:
+        raise UserError(str(err)) from None
+    rec = render_path_video(scene, args.path, out, seconds=seconds, fps=fps,
+                            size=args.size, downscale=args.downscale)
+    print(f"wrote {out}: {n} frames of {rec['width']}x{rec['height']} px at {fps:g} fps "
+          f"({args.path}, {rec['seconds']:.1f} s to render)")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    """`nerf-edu export RUN --mesh FILE.ply`: marching cubes of a run's density
+    (nerf_edu.view.mesh)."""
+    import json
+
+    from nerf_edu.avatar.runs import is_avatar_run
+    from nerf_edu.view.mesh import MAX_RESOLUTION, MeshError, export_mesh
+
+    _one_line_warnings()
+    mesh = Path(args.mesh)
+    if mesh.suffix.lower() != ".ply":
+        raise UserError(f"--mesh: '{mesh}' is not a .ply file; pass the mesh to write, e.g. "
+                        "--mesh mesh.ply")
+    if mesh.exists():
+        raise UserError(f"--mesh: '{mesh}' exists and a mesh is never overwritten; delete it "
+                        "or pass another --mesh FILE.ply")
+    if not 2 <= args.resolution <= MAX_RESOLUTION:
+        raise UserError(f"--resolution: must be a whole number in 2..{MAX_RESOLUTION} (lattice "
+                        f"points along the box's longest side), got {args.resolution}; use "
+                        "e.g. 128")
+    if args.threshold is not None and not (math.isfinite(args.threshold) and
+                                           args.threshold > 0):
+        raise UserError(f"--threshold: must be a positive density, got {args.threshold}; "
+                        "use e.g. 1 (or leave it out for the default)")
+    if is_avatar_run(args.run):
+        raise UserError(f"export: not supported for avatar runs (their density lives in a "
+                        f"deforming head's canonical space); {args.run} is one")
+    try:
+        rec = export_mesh(args.run, mesh, resolution=args.resolution,
+                          threshold=args.threshold, device=args.device)
+    except (*_user_errors(), MeshError) as err:
+        raise UserError(str(err)) from None
+    lattice = "x".join(str(n) for n in rec["lattice"])
+    print(f"wrote {mesh}: {rec['vertices']} vertices, {rec['faces']} faces at density "
+          f"{rec['threshold']:.4g} ({rec['threshold_rule']}), lattice {lattice}, "
+          f"{rec['seconds']:.1f} s")
+    if "chamfer" in rec:
+        print(f"Chamfer distance to the scene's true surface: {rec['chamfer']:.4g} (world "
+              f"units; scene box side {rec['scene_extent']:g}, lattice spacing "
+              f"{rec['spacing']:.3g})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rec, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _cmd_track(args: argparse.Namespace) -> int:
     from nerf_edu.track.pipeline import track_video
 
@@ -319,6 +474,42 @@ def _cmd_track(args: argparse.Namespace) -> int:
     except _user_errors() as err:
         raise UserError(str(err)) from None
     print(f"{result.root}: train on it with `nerf-edu train --data {result.root}`")
+    return 0
+
+
+def _cmd_poses(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from nerf_edu.capture.poses import estimate_poses
+
+    _one_line_warnings()
+    share = _count_or_fraction("--min-registered", args.min_registered)
+    if isinstance(share, int):  # "1" or "0": a fraction given without a point
+        share = float(share)
+    options = {"frames": args.frames, "max_image_size": args.max_image_size,
+               "max_features": args.max_features, "matcher": args.matcher,
+               "camera_model": args.camera_model, "min_images": args.min_images,
+               "min_registered": share, "seed": args.seed}
+    try:
+        source = args.input
+        if Path(source).is_file():  # a video: read through the tracker's frame reader
+            from nerf_edu.track.video import open_frames
+
+            try:
+                source = open_frames(source, min_frames=1)
+            except ImportError:
+                raise UserError(f"{args.input}: reading a video needs OpenCV (pip install -e "
+                                "\".[track]\" or opencv-python-headless); or pass a folder of "
+                                "its frames") from None
+        result = estimate_poses(source, args.out, verbose=args.verbose, log=print, **options)
+    except _user_errors() as err:
+        raise UserError(str(err)) from None
+    except ValueError as err:  # an option with an unusable value
+        name, _, rest = str(err).partition(":")
+        flag = f"--{name.replace('_', '-')}" if name in options else name
+        raise UserError(f"{flag}:{rest}") from None
+    print(result.summary())
+    print(f"{result.root}: wrote transforms.json, images/, sparse_points.ply, cameras.png; "
+          f"train on it with `nerf-edu train --data {result.root} --model ngp`")
     return 0
 
 
@@ -482,7 +673,8 @@ def _check_options(args: argparse.Namespace) -> None:
                                 "INSTA_DIR, or no --data/--scene); drop it for --model "
                                 "nerf|ngp|voxel")
     elif args.command == "render":
-        _check_folder_option("--out", args.out)
+        if args.path is None:  # with --path, --out is the video file
+            _check_folder_option("--out", args.out)
         if args.reenact is not None:
             from nerf_edu.avatar.runs import is_avatar_run, is_insta_folder
 
@@ -560,20 +752,81 @@ def build_parser() -> argparse.ArgumentParser:
                          help="avatar: the map into the canonical space, through the nearest "
                               "triangle's affine frame or INSTA's blend of its neighbours' "
                               "similarity frames")
+    p_train.add_argument("--view", action="store_true",
+                         help="open the live viewer on the fields being trained (this "
+                              "process; see `nerf-edu view`)")
+    p_train.add_argument("--view-port", dest="view_port", type=_whole, default=8080,
+                         help="--view: the viewer's port (8080; the next free one if taken)")
+    p_train.add_argument("--view-host", dest="view_host", default="127.0.0.1",
+                         help="--view: the address to serve on (127.0.0.1; 0.0.0.0 for every "
+                              "interface)")
     p_train.set_defaults(func=_cmd_train)
 
+    p_view = sub.add_parser(
+        "view", help="look at a run (trained or training) in the browser",
+        description="Serves a live viewer (viser) of a run folder's newest checkpoint: orbit, "
+                    "pan and zoom with the mouse; the view renders coarse while the camera "
+                    "moves and refines to the full canvas when it rests. A run that another "
+                    "process is training is reloaded at each new checkpoint, with one torch "
+                    "thread at a low priority.")
+    p_view.add_argument("run", metavar="RUN", help="a run folder written by `nerf-edu train`")
+    p_view.add_argument("--port", type=_whole, default=8080,
+                        help="port to serve on (8080; the next free one if taken)")
+    p_view.add_argument("--host", default="127.0.0.1",
+                        help="address to serve on (127.0.0.1; 0.0.0.0 for every interface)")
+    p_view.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p_view.set_defaults(func=_cmd_view)
+
     for name, func, text in (("eval", _cmd_eval, "metrics of a run on held-out views"),
-                             ("render", _cmd_render, "images of a run's held-out views")):
+                             ("render", _cmd_render, "images of a run's held-out views, or a "
+                                                       "camera-path video (--path)")):
         p = sub.add_parser(name, help=text)
         p.add_argument("run", metavar="RUN", help="a run folder written by `nerf-edu train`")
         p.add_argument("--split", default="test", choices=("train", "val", "test"))
         p.add_argument("--device", default="auto", help="auto | cpu | cuda")
         if name == "render":
-            p.add_argument("--out", metavar="DIR", help="image folder (default RUN/renders/SPLIT)")
+            p.add_argument("--out", metavar="DIR", help="image folder (default "
+                           "RUN/renders/SPLIT); with --path the video file (default "
+                           "RUN/renders/PATH.mp4, never overwritten)")
             p.add_argument("--reenact", metavar="EXPR_DIR",
                            help="avatar runs: drive the avatar with the tracked meshes and "
                                 "expressions of this INSTA folder")
+            p.add_argument("--path", choices=("orbit", "spiral"),
+                           help="render a camera-path video (H.264 mp4) instead of the "
+                                "held-out views: orbit (a circle about the scene centre at the "
+                                "training cameras' mean distance and elevation) or spiral "
+                                "(LLFF's spiral about the mean training camera)")
+            p.add_argument("--seconds", type=_real,
+                           help=f"--path: length of the video ({_VIDEO_SECONDS:g})")
+            p.add_argument("--fps", type=_real,
+                           help=f"--path: frames per second ({_VIDEO_FPS:g}); seconds x fps "
+                                "frames are rendered")
+            p.add_argument("--size", type=_video_size, metavar="WxH",
+                           help="--path: video size in pixels, even (default: the training "
+                                "images' size)")
+            p.add_argument("--downscale", type=_real, metavar="D",
+                           help="--path: shrink the training images' size D times")
         p.set_defaults(func=func)
+
+    p_export = sub.add_parser(
+        "export", help="a mesh of a run's density (marching cubes, PLY with vertex colours)",
+        description="Samples a NeRF, ngp or voxel run's density on a lattice over its scene "
+                    "box (ngp / voxel: the occupied cells of its occupancy grid), extracts the "
+                    "iso-surface at a density threshold with marching cubes, colours each "
+                    "vertex with the radiance seen from outside, and writes a binary PLY. On "
+                    "a built-in scene it also prints the Chamfer distance to the true surface.")
+    p_export.add_argument("run", metavar="RUN", help="a run folder written by `nerf-edu train`")
+    p_export.add_argument("--mesh", metavar="FILE.ply", required=True,
+                          help="the PLY file to write (never overwritten)")
+    p_export.add_argument("--resolution", type=_whole, default=128,
+                          help="lattice points along the box's longest side (128, as "
+                               "instant-ngp)")
+    p_export.add_argument("--threshold", type=_real, metavar="SIGMA",
+                          help="density of the surface (default: instant-ngp's 2.5 per unit "
+                               "of its unit cube, i.e. 2.5 / side of the base box)")
+    p_export.add_argument("--json", metavar="F", help="write the mesh's numbers as JSON to F")
+    p_export.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p_export.set_defaults(func=_cmd_export)
 
     p_track = sub.add_parser(
         "track", help="track a face in a video and write an INSTA folder for the avatar",
@@ -601,6 +854,46 @@ def build_parser() -> argparse.ArgumentParser:
     p_track.add_argument("--min-frames", type=_whole, default=10,
                          help="fewest frames with a face (10)")
     p_track.set_defaults(func=_cmd_track)
+
+    p_poses = sub.add_parser(
+        "poses", help="camera poses of your own photos or video (COLMAP) as a transforms.json",
+        description="Structure from motion with COLMAP (pycolmap, the capture extra: pip "
+                    "install -e \".[capture]\"): copies the photos (or the sharpest frame of "
+                    "each of --frames time windows of a video) into DIR/images, matches SIFT "
+                    "features, registers the images with one shared camera, and writes "
+                    "DIR/transforms.json (instant-ngp form, cameras ~4 units around the "
+                    "centre, z up, held-out views listed) that `nerf-edu train --data DIR` "
+                    "trains on, with DIR/cameras.png and DIR/sparse_points.ply. Nothing is "
+                    "written when it fails.")
+    p_poses.add_argument("input", metavar="IMAGES_OR_VIDEO",
+                         help="a folder of photos (one camera, one size) or a video file")
+    p_poses.add_argument("--out", metavar="DIR", required=True,
+                         help="the dataset folder to write (must not exist or be empty)")
+    p_poses.add_argument("--frames", type=_whole, default=100,
+                         help="video: frames to take, the sharpest of each equal time window "
+                              "(100)")
+    p_poses.add_argument("--max-image-size", dest="max_image_size", type=_whole, default=1600,
+                         help="SIFT runs on images shrunk to this long side in pixels (1600; "
+                              "smaller is faster)")
+    p_poses.add_argument("--max-features", dest="max_features", type=_whole, default=8192,
+                         help="SIFT features per image (8192)")
+    p_poses.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"),
+                         default="auto", help="pairs to match: every pair, or neighbours in "
+                              "name (time) order plus key images (auto: every pair up to 100 "
+                              "photos or 40 video frames)")
+    p_poses.add_argument("--camera-model", dest="camera_model", default="OPENCV",
+                         choices=("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
+                                  "RADIAL"),
+                         help="COLMAP's camera model, shared by all images (OPENCV: fx fy cx "
+                              "cy k1 k2 p1 p2)")
+    p_poses.add_argument("--min-images", dest="min_images", type=_whole, default=3,
+                         help="fewest images to start with (3)")
+    p_poses.add_argument("--min-registered", dest="min_registered", default="50%",
+                         help="share of the images that must be registered, else it is an "
+                              "error (50%%)")
+    p_poses.add_argument("--seed", type=_whole, default=0, help="COLMAP's random seed (0)")
+    p_poses.add_argument("--verbose", action="store_true", help="show COLMAP's log")
+    p_poses.set_defaults(func=_cmd_poses)
 
     p_scene = sub.add_parser("scene", help="list or write the built-in scenes")
     p_scene.add_argument("action", choices=("list", "make"))

@@ -1,6 +1,7 @@
 """Security properties of the package's source, checked on its syntax tree (issue 7):
 checkpoints and caches load with ``torch.load(weights_only=True)`` only, nothing is unpickled,
-no shell command is built, ``np.load`` never allows pickles."""
+no shell command is built (benchmarks start processes from argument lists only), ``np.load``
+never allows pickles."""
 
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ def test_source_loads_nothing_unsafely(path):
         if isinstance(node, ast.Import | ast.ImportFrom):
             names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
             banned = {"pickle", "dill", "cloudpickle", "marshal", "shelve", "subprocess"}
+            if path.parent.name == "bench":  # benchmarks start a second process (a training
+                banned.discard("subprocess")  # beside a viewer) from an argument list
             assert not banned & {n.split(".")[0] for n in names}, \
                 f"{path}:{node.lineno}: imports {names}"
     for call, name in _calls(tree):
@@ -44,6 +47,8 @@ def test_source_loads_nothing_unsafely(path):
         assert name not in ("os.system", "os.popen", "eval", "exec", "os.execv", "os.execvp",
                             "os.spawnl", "os.spawnv"), where
         assert _keyword(call, "shell") is not True, where
+        if name.startswith("subprocess."):  # an argument list, never a command string
+            assert call.args and not isinstance(call.args[0], ast.Constant | ast.JoinedStr), where
 
 
 def test_the_check_sees_the_loads_it_guards():

@@ -26,6 +26,10 @@ TOPICS: dict[str, str] = {
     "avatar": "Chapter 7: nearest triangle vs brute force, mesh-distance skip, PSNR vs time",
     "track": "Chapter 8: the face tracker against a rendered video's true meshes, and the "
              "avatar on the real video",
+    "viewer": "The live viewer: a training's steps/s with the viewer open in headless "
+              "Chromium, at rest and while the camera moves",
+    "poses": "Your own capture: COLMAP poses of the fox's photos against the shipped ones, "
+             "and ngp trained on both",
 }
 
 
