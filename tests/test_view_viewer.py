@@ -542,6 +542,9 @@ def test_view_run_loads_each_new_checkpoint(tmp_path):
         assert v.scene.step == 2 and "step 2" in lines[0]
         version = v.version
         train(config, out=run, resume=True, show_progress=False)
+        time.sleep(1.5)
+        assert v.scene.step == 2  # no browser: nothing is loaded
+        v._connect(FakeClient(FakeCamera(v.scene.default_camera()[0], width=32, height=24)))
         _wait(lambda: v.scene.step == 4)
         assert v.version > version and any("showing step 4" in x for x in lines)
     finally:

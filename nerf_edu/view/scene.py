@@ -7,7 +7,10 @@ convention: the camera looks down :math:`-z`, :math:`+y` up) and a pinhole
 :class:`~nerf_edu.render.Intrinsics`. :class:`RunScene` loads a run's newest checkpoint (a NeRF,
 hash-grid or voxel run of :mod:`nerf_edu.train`) and renders such a camera with exactly the
 deterministic renderer the evaluation uses (``ModelSpec.render_image``), so a view of a test
-camera here is the test render, pixel for pixel.
+camera here is the test render, pixel for pixel. :class:`AvatarRunScene` does the same for an
+avatar run (one of its test frames — that frame's tracked mesh and expression — seen from any
+camera), and :func:`open_scene` picks the one a run folder holds. :class:`TurnLock` is the
+lock ``train --view`` shares between the training loop and the viewer.
 
 >>> import tempfile, pathlib
 >>> from nerf_edu.train import TrainConfig, train

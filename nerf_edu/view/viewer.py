@@ -337,6 +337,7 @@ class ClientView:
         self.frame_index: int | None = 0 if viewer.frames else None
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._idle = False  # waiting with no timer: only a wake starts it again
         self._last_move = 0.0
         self._settled = False  # the finest level of this camera was shown once
         self._bucket, self._bucket_time = 0.0, time.perf_counter()
@@ -420,6 +421,13 @@ class ClientView:
             self._last_move = time.perf_counter()
         self._wake.set()
 
+    def scene_changed(self) -> None:
+        """The fields changed: wake the loop only if it sleeps without a timer (a loop that
+        waits for its budget looks again when that runs out) — a training calls this after
+        every step, and a thread woken that often would take the interpreter from it."""
+        if self._idle:
+            self._wake.set()
+
     def stop(self) -> None:
         self._stop.set()
         self._wake.set()
@@ -445,7 +453,12 @@ class ClientView:
     def _loop(self) -> None:
         timeout = None
         while not self._stop.is_set():
+            self._idle = timeout is None
+            if self._idle and self.viewer.live and self._settled and \
+                    self.viewer.version != self.shown.version:
+                self._wake.set()  # changed just before this loop went idle
             self._wake.wait(timeout)
+            self._idle = False
             self._wake.clear()
             if self._stop.is_set():
                 break
@@ -730,7 +743,7 @@ class Viewer:
         drawn again (within ``refresh_share``)."""
         self.version += 1
         for c in self.clients():
-            c.wake()
+            c.scene_changed()
 
     def clients(self) -> list[ClientView]:
         with self._clients_lock:
@@ -887,9 +900,10 @@ class Viewer:
             view.stop()
 
     def _watch(self) -> None:
-        """Poll the run folder: a newer checkpoint is loaded and shown; a training that starts
-        in another process makes this viewer share the CPU."""
-        failed_step = None
+        """Poll the run folder: a newer checkpoint is loaded and shown — while a browser is
+        connected, and no more often than keeps the loading within ``refresh_share`` of the
+        time; a training that starts in another process makes this viewer share the CPU."""
+        failed_step, next_load = None, 0.0
         while not self._closed.wait(self.poll_seconds):
             run_dir = self.scene.run_dir
             if run_dir is not None and not self.shared_cpu and is_being_trained(run_dir):
@@ -898,9 +912,12 @@ class Viewer:
                          "lowered to 1 thread, low priority")
                 for c in self.clients():
                     c.wake()
+            if not self.clients() or time.perf_counter() < next_load:
+                continue  # nobody looks, or the last load was recent
             latest = self.scene.latest_step()
             if latest is None or latest == self.scene.step or latest == failed_step:
                 continue
+            t0 = time.perf_counter()
             try:
                 step = self.scene.reload()
             except Exception as err:  # noqa: BLE001 - e.g. a checkpoint removed while read
@@ -909,6 +926,8 @@ class Viewer:
                          f": {str(err)[:160]}); trying the next checkpoint")
                 continue
             failed_step = None
+            seconds = time.perf_counter() - t0
+            next_load = t0 + seconds / self.refresh_share
             self.log(f"nerf-edu view: showing step {step}")
             self.changed()
 
