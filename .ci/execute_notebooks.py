@@ -127,15 +127,17 @@ def _audit(fig) -> None:
             if not UNIT.search(label):
                 problems.append(f"colour bar of '{name}': label '{label}' has no [unit]")
             continue
-        if not ax.axison:
+        # A 3D axes turns the 2D frame off and draws its own three axes (``_axis3don``).
+        three_d = ax.name == "3d"
+        if not (ax._axis3don if three_d else ax.axison):
             if has_content:
                 problems.append(f"'{name}': axes are turned off; label them (e.g. 'x [px]')")
             continue
-        for which in ("x", "y"):
-            axis = ax.xaxis if which == "x" else ax.yaxis
+        for which in ("x", "y", "z") if three_d else ("x", "y"):
+            axis = getattr(ax, f"{which}axis")
             if not axis.get_visible():
                 continue
-            label = _axis_label(ax, which)
+            label = ax.get_zlabel().strip() if which == "z" else _axis_label(ax, which)
             if not label:
                 problems.append(f"'{name}': no {which} label")
             elif not _is_categorical(axis) and not UNIT.search(label):

@@ -67,3 +67,41 @@ def test_unnumbered_section_fails_the_notebook_check():
 @pytest.mark.parametrize("path", CHAPTERS, ids=lambda p: p.name[:2])
 def test_every_chapter_glues_its_numbers(path):
     assert prose.check_notebook(nbformat.read(path, as_version=4), path.name) == []
+
+
+def _audit_problems(fig, tmp_path, monkeypatch):
+    ex = _load("execute_notebooks")
+    path = tmp_path / "audit.jsonl"
+    monkeypatch.setenv(ex.AUDIT_ENV, str(path))
+    ex._audit(fig)
+    import json
+    return [p for line in path.read_text().splitlines() for p in json.loads(line)["problems"]]
+
+
+def test_figure_audit_reads_3d_axes(tmp_path, monkeypatch):
+    """A 3D axes hides the 2D frame and draws its own: labelled x/y/z with units pass, a
+    missing z unit or a 3D axes turned off fails."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def figure(zlabel, off=False):
+        fig = plt.figure()
+        ax = fig.add_subplot(projection="3d")
+        ax.plot([0, 1], [0, 1], [0, 1])
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_zlabel(zlabel)
+        ax.set_title("cameras")
+        if off:
+            ax.set_axis_off()
+        return fig
+
+    assert _audit_problems(figure("z [m]"), tmp_path, monkeypatch) == []
+    (tmp_path / "audit.jsonl").unlink()
+    assert _audit_problems(figure("height"), tmp_path, monkeypatch) == [
+        "'cameras': z label 'height' has no [unit]"]
+    (tmp_path / "audit.jsonl").unlink()
+    problems = _audit_problems(figure("z [m]", off=True), tmp_path, monkeypatch)
+    assert len(problems) == 1 and "turned off" in problems[0]
+    plt.close("all")
