@@ -360,6 +360,25 @@ def test_a_live_scene_is_drawn_again_within_its_share_of_the_time(viewer_of):
     _wait(lambda: client.scene.images[-1][1] == "png")
 
 
+def test_a_moving_camera_leaves_a_training_half_the_time(viewer_of):
+    scene = ColourScene(seconds_per_ray=2e-5)
+    v = viewer_of(scene, live=True, moving_share=0.5)
+    camera = FakeCamera(look_at_c2w([2.0, 2.0, 1.0], [0.0, 0.0, 0.0]), width=200, height=150)
+    v._connect(FakeClient(camera))
+    time.sleep(0.3)
+    start, n = time.perf_counter(), len(scene.renders)
+    angle = 0.0
+    while time.perf_counter() - start < 2.0:  # the mouse orbits
+        angle += 0.05
+        camera.move(look_at_c2w([2 * np.cos(angle), 2 * np.sin(angle), 1.0], [0.0, 0.0, 0.0]))
+        time.sleep(0.01)
+    window = time.perf_counter() - start
+    spent = sum(scene.seconds_per_ray * w * h for _, w, h in scene.renders[n:])
+    moves = [f for f in v.frames_sent if f.kind == "move" and f.time > start]
+    assert len(moves) >= 0.25 * window / v.moving_seconds
+    assert spent <= 0.5 * window + 2 * v.moving_seconds, (spent, window)
+
+
 def test_the_final_view_is_the_run_scenes_render(tmp_path, viewer_of):
     """Bands of rows at full size give the image RunScene renders in one piece."""
     from nerf_edu.train import TrainConfig, train

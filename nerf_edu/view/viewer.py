@@ -40,9 +40,11 @@ whole coarse frame, or one band of a finer level), so the two take turns and nev
 thread pools at once. Once a camera's finest level has been shown, the view of the changing
 fields is drawn again — at the finest level that fits ``refresh_seconds``, then finer — from
 a budget that grows by ``refresh_share`` seconds per second (at most ``refresh_burst``): at
-rest, the viewer takes at most that share of the time. ``nerf-edu view`` of a run that another
-process is training (its folder is locked) loads each new checkpoint as it appears, under the
-same budget, with one torch thread and a lower priority.
+rest, the viewer takes at most that share of the time; while the camera moves, at most
+``moving_share`` (half: about five coarse frames a second, the training at half speed).
+``nerf-edu view`` of a run that another process is training (its folder is locked) loads each
+new checkpoint as it appears while a browser looks, under the same budget, with one torch
+thread at the lowest priority (:func:`share_cpu`).
 """
 
 from __future__ import annotations
@@ -271,13 +273,17 @@ def is_being_trained(run_dir: str | Path) -> bool:
 
 def share_cpu(niceness: int = 10) -> None:
     """Leave the CPU to a training in another process: one torch thread, and a lower priority
-    for the calling thread and the threads it starts afterwards (Linux: the nice value is a
-    thread's)."""
+    for the calling thread and the threads it starts afterwards (Linux: priorities are a
+    thread's) — ``os.nice``, and where there is one the idle scheduling class, whose threads
+    run only on a core nothing else wants, so that they never hold up the training's threads
+    (each of which waits for the others at every parallel step)."""
     import torch
 
     torch.set_num_threads(1)
     with contextlib.suppress(OSError, AttributeError):
         os.nice(niceness)
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
 # --------------------------------------------------------------------------------------------
@@ -340,6 +346,7 @@ class ClientView:
         self._idle = False  # waiting with no timer: only a wake starts it again
         self._last_move = 0.0
         self._settled = False  # the finest level of this camera was shown once
+        self._last_coarse: tuple[float, float] | None = None  # (end, seconds)
         self._bucket, self._bucket_time = 0.0, time.perf_counter()
         self._last_refresh = 0.0
         self._niced = viewer.shared_cpu
@@ -487,6 +494,9 @@ class ClientView:
                 return None
             shown = self.shown
             if view.key != shown.key:
+                wait = self._moving_wait()
+                if wait > 0:
+                    return wait
                 self._render_coarse(view)
                 continue
             due = None
@@ -516,6 +526,16 @@ class ClientView:
                 return due
             return None
         return None
+
+    def _moving_wait(self) -> float:
+        """While the camera moves over a scene that is training (here or in another process),
+        a coarse frame of T seconds is followed by T (1 - m) / m seconds for the training
+        (m = ``moving_share``)."""
+        v = self.viewer
+        if not (v.training or v.shared_cpu) or v.moving_share >= 1 or self._last_coarse is None:
+            return 0.0
+        end, seconds = self._last_coarse
+        return end + seconds * (1 - v.moving_share) / v.moving_share - time.perf_counter()
 
     # -- a live scene at rest: drawn again within ``refresh_share`` of the time -------------
 
@@ -569,6 +589,7 @@ class ClientView:
         sizes = tuple(self._levels(view))
         w, h = sizes[0]
         image, seconds = self._render(view, resized(view.k, w, h), self.viewer.moving_threads)
+        self._last_coarse = (time.perf_counter(), seconds)
         self.shown = Shown(view.key, version, 0, sizes, image, step)
         final = len(sizes) == 1
         self._settled = final
@@ -672,6 +693,7 @@ class Viewer:
                  first_seconds: float = 0.02, rest_seconds: float = 0.25,
                  partial_seconds: float = 0.7, refresh_share: float = 0.1,
                  refresh_seconds: float = 0.5, refresh_burst: float = 1.0,
+                 moving_share: float = 0.5,
                  min_refresh: float = 1.0, poll_seconds: float = 1.0, jpeg_quality: int = 85,
                  min_side: int = 8, overlay_delay: float = 0.5, log=print,
                  label: str | None = None) -> None:
@@ -682,11 +704,13 @@ class Viewer:
                               "viser==1.1.1`") from None
         self.scene, self.log = scene, log
         self.live, self.watch = bool(live or watch), bool(watch)
+        self.training = bool(live)  # a training in this process changes the fields
         self.shared_cpu = bool(shared_cpu)
         self.moving_seconds, self.first_seconds = float(moving_seconds), float(first_seconds)
         self.rest_seconds, self.partial_seconds = float(rest_seconds), float(partial_seconds)
         self.refresh_share, self.min_refresh = float(refresh_share), float(min_refresh)
         self.refresh_seconds, self.refresh_burst = float(refresh_seconds), float(refresh_burst)
+        self.moving_share = float(moving_share)
         self.poll_seconds, self.jpeg_quality = float(poll_seconds), int(jpeg_quality)
         self.min_side, self.overlay_delay = int(min_side), float(overlay_delay)
         self.frames = int(getattr(scene, "frames", 0) or 0)
