@@ -17,6 +17,10 @@ trains it, for the same seconds on the estimated poses and on the shipped ones, 
 training and test images (the shipped file's holdout, written into the estimated file's split
 lists), then the test PSNR of each — what the estimated poses cost against the shipped ones.
 
+``$NERF_EDU_BENCH_POSES_KEEP``, a new or empty folder, keeps what is otherwise thrown away:
+the estimated dataset in ``fox-poses/`` and the two run folders in ``runs/estimated`` and
+``runs/shipped`` (to look at with ``nerf-edu view``, ``render --path`` or ``export --mesh``).
+
 Records: ``kind="poses"`` (one; ``per_frame`` lists each matched frame's rotation and centre
 error), ``kind="curve"`` and ``kind="test"`` (per training, ``poses`` = estimated | shipped).
 ``--fast`` runs SIFT on images of at most 800 px instead of 1600.
@@ -34,11 +38,15 @@ import numpy as np
 
 from nerf_edu.instrument import Report
 
-__all__ = ["COLUMNS", "fox_root", "plot", "run", "sizes"]
+__all__ = ["COLUMNS", "RECORD", "fox_root", "plot", "run", "sizes"]
 
 COLUMNS = ["method", "kind", "poses", "registered", "images", "reprojection_px", "points",
            "rotation_median_deg", "rotation_max_deg", "centre_median", "focal_error_pct",
            "psnr", "ssim", "step", "seconds"]
+
+# The committed full-size record, which Chapter 6 reads (regenerate it with
+# ``nerf-edu bench poses --json nerf_edu/bench/records/poses.json --plot …/poses.png``).
+RECORD = Path(__file__).resolve().parent / "records" / "poses.json"
 
 
 def sizes(fast: bool) -> dict:
@@ -113,13 +121,13 @@ def _same_split(estimated: Path, shipped_data) -> list[str]:
     return lost
 
 
-def _train(root: Path, poses: str, size: dict, data) -> list[dict]:
+def _train(root: Path, poses: str, size: dict, data, out: Path | None = None) -> list[dict]:
     from nerf_edu.train import TrainConfig, evaluate, train
 
     config = TrainConfig(data=str(root), model="ngp", downscale=size["downscale"], steps=10**9,
                          max_seconds=size["train_seconds"], eval_every=100,
                          background="black", device="cpu")
-    result = train(config, dataset=data, show_progress=False)
+    result = train(config, out=out, dataset=data, show_progress=False)
     test = evaluate(result.fields, data.test, data.aabb, config, background=data.background)
     curve = [dict(r, kind="curve", poses=poses) for r in result.history]
     return curve + [{"method": config.method, "kind": "test", "poses": poses,
@@ -145,8 +153,13 @@ def run(fast: bool = False) -> Report:
                             "nothing measured")
         return report
     size = sizes(fast)
+    keep = os.environ.get("NERF_EDU_BENCH_POSES_KEEP")
+    if keep and Path(keep).exists() and any(Path(keep).iterdir()):
+        raise SystemExit(f"NERF_EDU_BENCH_POSES_KEEP={keep} holds files already; name a new or "
+                         "empty folder")
     with tempfile.TemporaryDirectory(prefix="nerf-edu-bench-poses-") as tmp:
-        out = Path(tmp) / "fox-poses"
+        base = Path(keep) if keep else Path(tmp)
+        out = base / "fox-poses"
         result = estimate_poses(root / "images", out, max_image_size=size["max_image_size"],
                                 show_progress=False)
         summary, frames = compare_poses(out, root)
@@ -159,7 +172,8 @@ def run(fast: bool = False) -> Report:
                     "max_image_size": size["max_image_size"], "aabb_scale": result.aabb_scale,
                     "unregistered": result.unregistered, "pair_check": result.check,
                     "per_frame": frames})
-        report.notes.append(result.summary().replace("\n", "; "))
+        # the record names no folder of this machine ("fox-poses" for the dataset, "fox")
+        report.notes.append(result.summary().replace("\n", "; ").replace(str(out), out.name))
         report.notes.append(
             f"against the shipped poses ({summary['matched']} frames matched by name, after a "
             f"similarity): rotation error median {summary['rotation_median_deg']:.3f} deg, max "
@@ -172,14 +186,15 @@ def run(fast: bool = False) -> Report:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", DatasetWarning)
             shipped = load_transforms(root, downscale=size["downscale"], background="black")
-        report.notes.extend(str(w.message) for w in caught)
+        report.notes.extend(str(w.message).replace(str(root), root.name) for w in caught)
         lost = _same_split(out, shipped)
         if lost:
             report.notes.append(f"held-out images not registered, left out of the estimated "
                                 f"poses' test: {', '.join(lost)}")
         estimated = load_transforms(out, downscale=size["downscale"], background="black")
         for poses, data, folder in (("estimated", estimated, out), ("shipped", shipped, root)):
-            report.extend(_train(folder, poses, size, data))
+            report.extend(_train(folder, poses, size, data,
+                                 out=base / "runs" / poses if keep else None))
         tests = {r["poses"]: r for r in report.where(kind="test")}
         report.notes.append(
             f"ngp, {size['train_seconds']:.0f} s, downscale {size['downscale']}: test PSNR "
@@ -218,7 +233,7 @@ def plot(report: Report, path: str | Path | None = None):
         ax.axhline(float(np.median(err)), color="k", ls="--", lw=1,
                    label=f"median {np.median(err):.3f} deg")
         ax.legend(fontsize=7)
-    ax.set_xlabel("frame (by file name)")
+    ax.set_xlabel("frame, by file name [index]")
     ax.set_ylabel("rotation error [deg]")
     ax.set_title("after the similarity alignment", fontsize=9)
     if curves:
