@@ -587,3 +587,46 @@ def test_avatar_training_with_the_viewer(tmp_path):
         assert v.scene.fields["field"] is result.field
     finally:
         v.close()
+
+
+def test_step_turns_run_renders_in_the_training_thread_between_steps():
+    """train --view: a render asked from a viewer thread runs in the training's thread after
+    its step, never during one; after the training, in the asking thread; errors come back."""
+    from nerf_edu.view.scene import StepTurns
+
+    turns = StepTurns()
+    trainer, in_step, seen = threading.get_ident(), threading.Event(), []
+
+    def render():
+        assert not in_step.is_set(), "a render ran during a step"
+        seen.append(threading.get_ident())
+        return len(seen)
+
+    results, errors = [], []
+
+    def viewer():
+        results.extend(turns.run(render) for _ in range(3))
+        try:
+            turns.run(lambda: 1 / 0)
+        except ZeroDivisionError as err:
+            errors.append(err)
+
+    thread = threading.Thread(target=viewer)
+    with turns.step_lock:  # the training's first step makes it the serving thread
+        thread.start()
+        time.sleep(0.05)
+    for _ in range(200):
+        with turns.step_lock:
+            in_step.set()
+            time.sleep(0.002)
+            in_step.clear()
+        if not thread.is_alive():
+            break
+    thread.join(timeout=5)
+    assert results == [1, 2, 3] and seen == [trainer] * 3 and len(errors) == 1
+    turns.retire()
+    other = []
+    t = threading.Thread(target=lambda: other.append(turns.run(threading.get_ident)))
+    t.start()
+    t.join(timeout=5)
+    assert other == [t.ident]

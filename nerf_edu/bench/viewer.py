@@ -1,7 +1,8 @@
 """``nerf-edu bench viewer`` — what the live viewer costs a training beside it.
 
 An ngp field is trained on the built-in ``shapes`` scene (the trainer's defaults) by a
-:class:`~nerf_edu.train.trainer.Training` with the viewer of ``nerf-edu train --view`` attached
+:class:`~nerf_edu.train.trainer.Training` stepping in the main thread, as the command steps it,
+with the viewer of ``nerf-edu train --view`` attached
 (:func:`~nerf_edu.view.viewer.view_training`: the training holds the scene's lock around each
 step, the viewer around each render). Its steps per second are counted over windows of equal
 length, one after the other on the same run (once its rate is steady), in rounds of three
@@ -63,21 +64,23 @@ def _chromium() -> str | None:
 
 
 class _Trainer:
-    """The run, stepping in a thread; the time each step ended."""
+    """The run, stepping in the main thread as ``nerf-edu train --view`` steps it (:meth:`loop`,
+    until :meth:`stop`); the time each step ended. (In another thread the same steps run at
+    about half the rate on this machine's torch build: the baseline would not be the
+    command's.)"""
 
     def __init__(self, run) -> None:
         self.run, self.ends = run, []
-        self.thread = threading.Thread(target=self._loop, name="bench viewer training",
-                                       daemon=True)
-        self.thread.start()
+        self.done = threading.Event()
 
-    def _loop(self) -> None:
-        for _ in self.run.steps():
+    def loop(self) -> None:
+        for _ in self.run.steps(False):
             self.ends.append(time.perf_counter())
+            if self.done.is_set():
+                return
 
     def stop(self) -> None:
-        self.run.until = self.run.step_count  # the loop ends after the step under way
-        self.thread.join()
+        self.done.set()
 
     def steps_between(self, t0: float, t1: float) -> int:
         return sum(t0 < t <= t1 for t in self.ends)
@@ -156,19 +159,35 @@ def run(fast: bool = False) -> Report:
     viewer = view_training(training, port=0, log=lambda *a: None)
     trainer = _Trainer(training)
     chromium = _chromium()
+    failed: list[BaseException] = []
+
+    def measure() -> None:  # in a thread, while the main thread trains
+        try:
+            trainer.warm_up(size["warm_steps"])
+            if chromium is None:
+                report.notes.append("chromium not found (apt-get install -y chromium): only "
+                                    "the training without a viewer was measured")
+                for r in range(size["rounds"]):
+                    report.add({"method": config.method, "kind": "window",
+                                "case": "no viewer", "round": r,
+                                **_window(trainer, viewer, size["window"])})
+            else:
+                _in_process(report, config, trainer, viewer, chromium, size)
+        except BaseException as err:  # handed to the main thread
+            failed.append(err)
+        finally:
+            trainer.stop()
+
+    control = threading.Thread(target=measure, name="bench viewer measurement", daemon=True)
+    control.start()
     try:
-        trainer.warm_up(size["warm_steps"])
-        if chromium is None:
-            report.notes.append("chromium not found (apt-get install -y chromium): only the "
-                                "training without a viewer was measured")
-            for r in range(size["rounds"]):
-                report.add({"method": config.method, "kind": "window", "case": "no viewer",
-                            "round": r, **_window(trainer, viewer, size["window"])})
-        else:
-            _in_process(report, config, trainer, viewer, chromium, size)
+        trainer.loop()
+        control.join()
     finally:
         trainer.stop()
         viewer.close()
+    if failed:
+        raise failed[0]
     _ratios(report, config.method)
     if size["processes"] and chromium is not None:
         _two_processes(report, chromium, size)

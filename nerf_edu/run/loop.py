@@ -63,6 +63,8 @@ class StepRun:
     #: them steps exactly as before
     step_lock: contextlib.AbstractContextManager | None = None
     on_step: Callable[[Step], None] | None = None
+    #: called once when :meth:`steps` stops (finished, interrupted or failed)
+    on_end: Callable[[], None] | None = None
 
     @property
     def finished(self) -> bool:
@@ -81,6 +83,13 @@ class StepRun:
         """Train until :attr:`finished` (or step ``until``), yielding each :class:`Step`. The
         run folder is locked while it runs; a new run's folder is written at the first step,
         once data and model are built (no empty runs)."""
+        try:
+            yield from self._steps(show_progress)
+        finally:
+            if self.on_end is not None:
+                self.on_end()
+
+    def _steps(self, show_progress: bool) -> Iterator[Step]:
         config = self.config
         with self.opened(), lock_run_dir(self.run_dir, self.error, new_run=not self.resume):
             if self.run_dir is not None and not self.resume:

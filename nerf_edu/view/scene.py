@@ -26,6 +26,7 @@ lock ``train --view`` shares between the training loop and the viewer.
 
 from __future__ import annotations
 
+import queue
 import threading
 from pathlib import Path
 
@@ -35,7 +36,7 @@ import torch
 from nerf_edu.render import Intrinsics, pixel_rays
 from nerf_edu.run.device import resolve_device
 
-__all__ = ["AvatarRunScene", "RunScene", "TurnLock", "look_at_c2w", "open_scene"]
+__all__ = ["AvatarRunScene", "RunScene", "StepTurns", "TurnLock", "look_at_c2w", "open_scene"]
 
 
 def look_at_c2w(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -134,13 +135,23 @@ class RunScene:
         spec = model_spec(self.config.model)
         c2w = torch.as_tensor(np.asarray(c2w, dtype=np.float64))
         origins, directions = pixel_rays(intrinsics, c2w)
-        with self.lock:
-            out = spec.render_image(self.config, self.fields,
-                                    origins.to(torch.float32).to(self.device),
-                                    directions.to(torch.float32).to(self.device),
-                                    self.data.aabb.to(self.device),
-                                    background=self.data.background.to(self.device))
+        out = self._exclusive(lambda: spec.render_image(
+            self.config, self.fields, origins.to(torch.float32).to(self.device),
+            directions.to(torch.float32).to(self.device), self.data.aabb.to(self.device),
+            background=self.data.background.to(self.device)))
         return out["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32)
+
+    def _exclusive(self, fn):
+        """``fn()`` under :attr:`lock`; with :class:`StepTurns` (a training in this process),
+        in the training's own thread, between two of its steps."""
+        run = getattr(self.lock, "run", None)
+        if run is not None:
+            def no_grad():  # grad mode is a thread's: the training's has it on
+                with torch.no_grad():
+                    return fn()
+            return run(no_grad)
+        with self.lock:
+            return fn()
 
 
 class TurnLock:
@@ -177,6 +188,107 @@ class TurnLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+class _Call:
+    """A render handed to the training's thread: run once, by whoever claims it first."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.done = fn, threading.Event()
+        self.result = self.error = None
+        self._claim = threading.Lock()
+
+    def claim(self) -> bool:
+        return self._claim.acquire(blocking=False)
+
+    def __call__(self) -> None:
+        try:
+            self.result = self.fn()
+        except BaseException as err:  # raised again in the thread that asked
+            self.error = err
+        finally:
+            self.done.set()
+
+
+class StepTurns:
+    """``train --view``: the viewer's renders run in the training's thread, between its steps.
+
+    Two threads that take turns under a lock still do not share a CPU well with torch: each
+    thread that runs torch operators has its own pool of worker threads, and the pool of the
+    thread that just finished keeps its workers spinning for a while, on the cores the other
+    one now needs (measured on 2 cores: a viewer rendering in its own thread, under a lock,
+    held the training to a fifth of its steps per second; the same renders done by the
+    training's thread, a third of the time, left it two thirds). So a render asked for by a
+    viewer thread while a training runs is queued, and the training's thread runs it after its
+    step (:attr:`step_lock`, the training's side, is held around each step and serves the
+    queue when released); once the training has ended (:meth:`retire`), or when asked from the
+    training's thread, a render runs at once. Used as a context manager (a checkpoint swapped
+    in) it is a plain :class:`TurnLock`."""
+
+    def __init__(self) -> None:
+        self._lock = TurnLock()
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._trainer: int | None = None
+        self._active = False
+        self.step_lock = _TrainerSide(self)
+
+    def __enter__(self) -> StepTurns:
+        self._lock.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._lock.release()
+
+    def locked(self) -> bool:
+        return self._lock.locked()
+
+    def run(self, fn):
+        """``fn()``, in the training's thread while it trains; returns what it returns."""
+        if not self._active or threading.get_ident() == self._trainer:
+            with self._lock:
+                return fn()
+        call = _Call(fn)
+        self._calls.put(call)
+        while not call.done.wait(0.25):
+            if not self._active and call.claim():  # the training ended meanwhile
+                with self._lock:
+                    call()
+        if call.error is not None:
+            raise call.error
+        return call.result
+
+    def serve(self) -> None:
+        """Run the renders asked for meanwhile (in the calling thread: the training's)."""
+        while True:
+            try:
+                call = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            if call.claim():
+                with self._lock:
+                    call()
+
+    def retire(self) -> None:
+        """The training has ended: renders run in the threads that ask for them again."""
+        self._active = False
+        self.serve()
+
+
+class _TrainerSide:
+    """:attr:`StepTurns.step_lock`: held around each training step."""
+
+    def __init__(self, turns: StepTurns) -> None:
+        self.turns = turns
+
+    def __enter__(self) -> _TrainerSide:
+        t = self.turns
+        t._trainer, t._active = threading.get_ident(), True
+        t._lock.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.turns._lock.release()
+        self.turns.serve()
 
 
 class AvatarRunScene(RunScene):
@@ -250,8 +362,8 @@ class AvatarRunScene(RunScene):
         if not 0 <= j < self.frames:
             raise ValueError(f"frame: {j} is not a test frame; use 0..{self.frames - 1}")
         camera = (np.asarray(c2w, dtype=np.float64), intrinsics)
-        with self.lock:
-            image, _ = render_frame(self.fields["field"], self.data.test, j, camera=camera)
+        image, _ = self._exclusive(
+            lambda: render_frame(self.fields["field"], self.data.test, j, camera=camera))
         return image.cpu().numpy().astype(np.float32)
 
 

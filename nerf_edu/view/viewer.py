@@ -34,14 +34,15 @@ Nothing is rendered while no camera moves and no level is pending. The training 
 the scene box are added to a page once its first image is on its way (a browser drawing
 without a GPU would otherwise draw them first).
 
-**Sharing the CPU with a training.** In ``train --view`` the training loop holds the scene's
-:class:`~nerf_edu.view.scene.TurnLock` around each step and the viewer around each render (a
-whole coarse frame, or one band of a finer level), so the two take turns and never run their
-thread pools at once. Once a camera's finest level has been shown, the view of the changing
-fields is drawn again — at the finest level that fits ``refresh_seconds``, then finer — from
-a budget that grows by ``refresh_share`` seconds per second (at most ``refresh_burst``): at
-rest, the viewer takes at most that share of the time; while the camera moves, at most
-``moving_share`` (half: about five coarse frames a second, the training at half speed).
+**Sharing the CPU with a training.** In ``train --view`` each render the viewer asks for (a
+whole coarse frame, or one band of a finer level) is run by the training's own thread between
+two of its steps (:class:`~nerf_edu.view.scene.StepTurns`), so the two take turns on one torch
+thread pool and never spin two pools against each other. Once a camera's finest level has been
+shown, the view of the changing fields is drawn again — at the finest level that fits
+``refresh_seconds``, then finer — from a budget that grows by ``refresh_share`` seconds per
+second (at most ``refresh_burst``): at rest, the viewer takes at most that share of the time;
+while the camera moves, at most ``moving_share`` (half: about five coarse frames a second, the
+training at half speed).
 ``nerf-edu view`` of a run that another process is training (its folder is locked) loads each
 new checkpoint as it appears while a browser looks, under the same budget, with one torch
 thread at the lowest priority (:func:`share_cpu`).
@@ -565,7 +566,8 @@ class ClientView:
     # -- rendering -------------------------------------------------------------------------
 
     def _render(self, view: View, k: Intrinsics, threads: int) -> tuple[np.ndarray, float]:
-        """``view`` through ``k`` on ``threads`` torch threads (this thread's own setting)."""
+        """``view`` through ``k`` on ``threads`` torch threads (a setting of the whole process:
+        with a training in it, ``threads`` is always the process's own, and nothing changes)."""
         import torch
 
         if torch.get_num_threads() != threads:
@@ -720,8 +722,11 @@ class Viewer:
         #: torch threads of a render: while the camera moves (1: a frame of a few thousand rays
         #: gains little from more, and on a CPU shared with the browser a second thread that
         #: waits for a core stalls the first), and at rest (all, unless a training in another
-        #: process shares the CPU)
-        self.moving_threads = 1
+        #: process shares the CPU). With a training in this process, never changed: torch's
+        #: thread count is the process's, not the calling thread's (measured: one
+        #: ``set_num_threads(1)`` in a viewer thread slows the training's steps in the main
+        #: thread by a quarter for good), and the turn lock gives each render all the cores.
+        self.moving_threads = max(1, torch.get_num_threads()) if self.training else 1
         self.all_threads = max(1, torch.get_num_threads())
         self._clocks: dict[int, RayClock] = {}
         self.records: list[Frame] = []
@@ -1083,12 +1088,12 @@ def view_run(run_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
 def view_training(run, *, host: str = "127.0.0.1", port: int = 8080, log=print) -> Viewer:
     """A viewer of the fields a :class:`~nerf_edu.run.loop.StepRun` (a NeRF / grid
     :class:`~nerf_edu.train.trainer.Training` or an
-    :class:`~nerf_edu.avatar.train.AvatarTraining`) is training in this process: the run holds
-    the scene's :class:`~nerf_edu.view.scene.TurnLock` around each step, the viewer around
-    each render, and each step marks the fields as changed."""
-    from nerf_edu.view.scene import AvatarRunScene, RunScene, TurnLock
+    :class:`~nerf_edu.avatar.train.AvatarTraining`) is training in this process: the run's
+    thread does the viewer's renders between its steps (the scene's
+    :class:`~nerf_edu.view.scene.StepTurns`), and each step marks the fields as changed."""
+    from nerf_edu.view.scene import AvatarRunScene, RunScene, StepTurns
 
-    lock = TurnLock()
+    lock = StepTurns()
     if hasattr(run, "field"):  # the avatar trainer
         scene = AvatarRunScene(run.config, {"field": run.field}, run.data, device=run.device,
                                lock=lock, run_dir=run.run_dir, step=run.step_count)
@@ -1101,7 +1106,7 @@ def view_training(run, *, host: str = "127.0.0.1", port: int = 8080, log=print) 
         scene.step = step.step
         viewer.changed()
 
-    run.step_lock, run.on_step = lock, on_step
+    run.step_lock, run.on_step, run.on_end = lock.step_lock, on_step, lock.retire
     log(f"nerf-edu view: the training at {viewer.url}")
     return viewer
 
