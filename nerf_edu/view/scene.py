@@ -9,8 +9,9 @@ hash-grid or voxel run of :mod:`nerf_edu.train`) and renders such a camera with 
 deterministic renderer the evaluation uses (``ModelSpec.render_image``), so a view of a test
 camera here is the test render, pixel for pixel. :class:`AvatarRunScene` does the same for an
 avatar run (one of its test frames — that frame's tracked mesh and expression — seen from any
-camera), and :func:`open_scene` picks the one a run folder holds. :class:`TurnLock` is the
-lock ``train --view`` shares between the training loop and the viewer.
+camera), and :func:`open_scene` picks the one a run folder holds. :class:`StepTurns` is how
+``train --view`` shares the fields: the training's thread renders the viewer's views between
+its steps.
 
 >>> import tempfile, pathlib
 >>> from nerf_edu.train import TrainConfig, train
@@ -213,12 +214,12 @@ class _Call:
 class StepTurns:
     """``train --view``: the viewer's renders run in the training's thread, between its steps.
 
-    Two threads that take turns under a lock still do not share a CPU well with torch: each
-    thread that runs torch operators has its own pool of worker threads, and the pool of the
-    thread that just finished keeps its workers spinning for a while, on the cores the other
-    one now needs (measured on 2 cores: a viewer rendering in its own thread, under a lock,
-    held the training to a fifth of its steps per second; the same renders done by the
-    training's thread, a third of the time, left it two thirds). So a render asked for by a
+    Two threads that take turns under a lock still do not share a CPU well with torch's CPU
+    operators (measured on 2 cores: 64² renders every 0.2 s by a viewer thread, under a
+    lock, held the training to a fifth of its steps per second; the same renders done by the
+    training's own thread left it two thirds; and the same steps run in a thread other than
+    the main one at about half speed — each thread that calls torch gets its own pool of
+    OpenMP workers, and two pools contend for the cores). So a render asked for by a
     viewer thread while a training runs is queued, and the training's thread runs it after its
     step (:attr:`step_lock`, the training's side, is held around each step and serves the
     queue when released); once the training has ended (:meth:`retire`), or when asked from the
