@@ -26,8 +26,9 @@ from tests.conftest import SMALL_HASH
 
 @pytest.fixture(scope="module")
 def fox_run(shared_data, tmp_path_factory):
-    """ngp on the fox at 1/16 size (67 x 120 px): 300 steps of 1024 rays, about 30 s on one
-    core — enough for the figurine's density to cross the mesh threshold."""
+    """ngp on the fox at 1/16 size (67 x 120 px): 300 steps of 1024 rays, about 45 s on 2
+    cores with the loading — enough for the density to cross the mesh threshold (at 200 steps
+    its largest value was barely above it)."""
     run = tmp_path_factory.mktemp("fox") / "run"
     cfg = TrainConfig(data=str(shared_data / "fox"), model="ngp", field=SMALL_HASH,
                       downscale=16, steps=300, eval_every=300, batch_rays=1024, lr=1e-2,
