@@ -41,8 +41,9 @@ thread pool and never spin two pools against each other. Once a camera's finest 
 shown, the view of the changing fields is drawn again — at the finest level that fits
 ``refresh_seconds``, then finer — from a budget that grows by ``refresh_share`` seconds per
 second (at most ``refresh_burst``): at rest, the viewer takes at most that share of the time;
-while the camera moves, at most ``moving_share`` (half: about five coarse frames a second, the
-training at half speed).
+while the camera moves, its renders take at most ``moving_share`` of the time (half: about
+five coarse frames a second; measured on 2 cores with the browser beside it, the training
+keeps a third of its steps per second while the camera moves, three fifths at rest).
 ``nerf-edu view`` of a run that another process is training (its folder is locked) loads each
 new checkpoint as it appears while a browser looks, under the same budget, with one torch
 thread at the lowest priority (:func:`share_cpu`).
@@ -725,7 +726,7 @@ class Viewer:
         #: process shares the CPU). With a training in this process, never changed: torch's
         #: thread count is the process's, not the calling thread's (measured: one
         #: ``set_num_threads(1)`` in a viewer thread slows the training's steps in the main
-        #: thread by a quarter for good), and the turn lock gives each render all the cores.
+        #: thread by a quarter for good), and the training's thread renders on all the cores.
         self.moving_threads = max(1, torch.get_num_threads()) if self.training else 1
         self.all_threads = max(1, torch.get_num_threads())
         self._clocks: dict[int, RayClock] = {}
