@@ -1,6 +1,7 @@
 """CI's check that the chapters' prose glues its measured numbers instead of typing them."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import nbformat
@@ -74,8 +75,9 @@ def _audit_problems(fig, tmp_path, monkeypatch):
     path = tmp_path / "audit.jsonl"
     monkeypatch.setenv(ex.AUDIT_ENV, str(path))
     ex._audit(fig)
-    import json
-    return [p for line in path.read_text().splitlines() for p in json.loads(line)["problems"]]
+    lines = path.read_text().splitlines()
+    path.unlink()
+    return [p for line in lines for p in json.loads(line)["problems"]]
 
 
 def test_figure_audit_reads_3d_axes(tmp_path, monkeypatch):
@@ -98,10 +100,8 @@ def test_figure_audit_reads_3d_axes(tmp_path, monkeypatch):
         return fig
 
     assert _audit_problems(figure("z [m]"), tmp_path, monkeypatch) == []
-    (tmp_path / "audit.jsonl").unlink()
     assert _audit_problems(figure("height"), tmp_path, monkeypatch) == [
         "'cameras': z label 'height' has no [unit]"]
-    (tmp_path / "audit.jsonl").unlink()
     problems = _audit_problems(figure("z [m]", off=True), tmp_path, monkeypatch)
     assert len(problems) == 1 and "turned off" in problems[0]
     plt.close("all")

@@ -14,10 +14,12 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from nerf_edu.cli import main
 from nerf_edu.data import DatasetWarning
+from nerf_edu.run.metrics import psnr
 from nerf_edu.train import TrainConfig, train
 from nerf_edu.view.paths import orbit_path, path_intrinsics
 from nerf_edu.view.scene import RunScene
@@ -39,10 +41,6 @@ def fox_run(shared_data, tmp_path_factory):
     return run
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    return float(10 * np.log10(1.0 / np.mean((a - b) ** 2)))
-
-
 def test_fox_orbit_video_is_the_runs_renders(fox_run, tmp_path, capsys):
     out = tmp_path / "fox-orbit.mp4"
     assert main(["render", str(fox_run), "--path", "orbit", "--seconds", "1", "--fps", "3",
@@ -61,7 +59,8 @@ def test_fox_orbit_video_is_the_runs_renders(fox_run, tmp_path, capsys):
     for i in (0, 2):
         expected = scene.render(path[i], path_intrinsics(ks[0], size=(34, 60)))
         assert expected.std() > 0.03  # the fox, not a blank frame
-        assert psnr(frames[i], expected) >= 28  # H.264, 4:2:0 colour: lossy
+        # H.264, 4:2:0 colour: lossy
+        assert psnr(torch.as_tensor(frames[i]), torch.as_tensor(expected)) >= 28
 
 
 def test_fox_mesh_is_a_coloured_surface_in_the_scene_box(fox_run, tmp_path, capsys):
@@ -75,7 +74,7 @@ def test_fox_mesh_is_a_coloured_surface_in_the_scene_box(fox_run, tmp_path, caps
     mesh = trimesh.load(out, process=False)
     assert len(mesh.vertices) == rec["vertices"] > 500 and len(mesh.faces) == rec["faces"]
     lo, hi = np.asarray(rec["box"], dtype=np.float64)
-    spacing = np.max(rec["spacing"])
+    spacing = rec["spacing"]
     assert (mesh.vertices >= lo - spacing).all() and (mesh.vertices <= hi + spacing).all()
     colors = mesh.visual.vertex_colors[:, :3] / 255.0
     assert colors.shape == (len(mesh.vertices), 3) and colors.std() > 0.03

@@ -240,9 +240,6 @@ class StepTurns:
     def __exit__(self, *exc) -> None:
         self._lock.release()
 
-    def locked(self) -> bool:
-        return self._lock.locked()
-
     def run(self, fn):
         """``fn()``, in the training's thread while it trains; returns what it returns."""
         if not self._active or threading.get_ident() == self._trainer:
