@@ -105,3 +105,20 @@ def test_figure_audit_reads_3d_axes(tmp_path, monkeypatch):
     problems = _audit_problems(figure("z [m]", off=True), tmp_path, monkeypatch)
     assert len(problems) == 1 and "turned off" in problems[0]
     plt.close("all")
+
+
+def test_the_budget_counts_the_lesser_of_wall_and_cpu_time(tmp_path):
+    """A kernel that sleeps spends wall time and no CPU time: what the busy machine's other
+    jobs take from a chapter is not charged to it; where the CPU time cannot be read, the wall
+    time is."""
+    ex = _load("execute_notebooks")
+    assert ex.charged_seconds(10.0, 3.0) == 3.0 and ex.charged_seconds(3.0, 10.0) == 3.0
+    assert ex.charged_seconds(5.0, None) == 5.0
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("import time\ntime.sleep(2.0)"),
+                nbformat.v4.new_code_cell("t = time.process_time()\n"
+                                          "while time.process_time() - t < 0.5:\n    pass")]
+    path = tmp_path / "01_sleep.ipynb"
+    nbformat.write(nb, path)
+    wall, cpu, _ = ex.run(path, tmp_path / "out", fast=True)
+    assert wall > 2.5 and 0.5 <= cpu < wall - 1.5, (wall, cpu)

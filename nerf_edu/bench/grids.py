@@ -223,7 +223,7 @@ FIT_VIEWS, FIT_EVAL_PIXELS = 4, 1024
 #: :data:`FIG2_FAST_STEPS` steps: the frequency field's large MLP would take most of CI's
 #: minutes.
 FIT_SAMPLES, FAST_SAMPLES = 2**14, 2**11
-FIG2_FAST_STEPS = 60
+FIG2_FAST_STEPS = 40
 #: Steps of the fits in FAST mode (the full runs: Fig. 2 and log2 T 400, Chapter 5 500).
 FAST_STEPS = 120
 
@@ -444,14 +444,16 @@ def bench_voxel_vs_mlp(fast: bool = False, resolutions=None, steps: int | None =
     data = fit_scene(fast)
     steps = steps or (FAST_STEPS if fast else 500)
     resolutions = resolutions or ((8, 16, 32) if fast else (8, 16, 32, 64, 96))
+    # evaluations cost more than the steps at FAST's size: 4 of them there, 8 at full size
+    every = max(1, steps // (4 if fast else 8))
     out = []
     for seed in seeds:
         configs = {f"voxel {n}^3": fit_config("voxel", {"encoding": {
             "otype": "VoxelGrid", "resolution": n, "n_features": 4}}, steps=steps, fast=fast,
-            lr=GRID_LR, seed=seed, eval_views=eval_views) for n in resolutions}
+            lr=GRID_LR, seed=seed, eval_views=eval_views, eval_every=every) for n in resolutions}
         configs["MLP (Chapter 3's encoding)"] = fit_config(
             "ngp", MLP_FIELD, steps=steps, fast=fast, lr=MLP_LR, seed=seed,
-            eval_views=eval_views)
+            eval_views=eval_views, eval_every=every)
         records, runs = fit_interleaved(configs, data,
                                         desc=f"voxel vs MLP, seed {seed} (interleaved)")
         for name, run in runs.items():
