@@ -630,3 +630,60 @@ def test_step_turns_run_renders_in_the_training_thread_between_steps():
     t.start()
     t.join(timeout=5)
     assert other == [t.ident]
+
+
+class _TorchCalls(torch.overrides.TorchFunctionMode):
+    """The torch functions called in the thread that entered it (the mode is per thread)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.calls.append(getattr(func, "__name__", repr(func)))
+        return func(*args, **(kwargs or {}))
+
+
+def _render_from_a_viewer_thread(scene, c2w, k, **kw):
+    """``scene.render`` asked from a viewer thread while this (the training's) thread serves
+    between its steps: the image, and the torch functions the viewer thread called."""
+    from nerf_edu.view.scene import StepTurns
+
+    scene.lock = turns = StepTurns()
+    out, calls = [], []
+
+    def viewer():
+        with _TorchCalls() as mode:
+            torch.zeros(1)  # the mode sees this thread's calls: the check below can fail
+            out.append(scene.render(c2w, k, **kw))
+        # grad mode is a flag of the thread (render's no_grad), not an operator
+        calls.extend(c for c in mode.calls[1:] if c != "_set_grad_enabled")
+
+    thread = threading.Thread(target=viewer)
+    with turns.step_lock:
+        thread.start()
+        time.sleep(0.05)
+    while thread.is_alive():
+        with turns.step_lock:
+            time.sleep(0.002)
+    thread.join()
+    turns.retire()
+    return out[0], calls
+
+
+def test_a_render_for_the_viewer_calls_no_torch_in_the_viewer_thread(tiny_run, avatar_run):
+    """Every torch operation of a render, down to the rays and the clamp, runs in the
+    training's thread: a viewer thread that ran even one parallel operator would get an
+    OpenMP team of its own, and with more OpenMP threads than cores libgomp stops spinning
+    at its barriers — measured on 2 cores: 6 000 sleeps and wake-ups a second in the
+    training's threads and 0.6 of its steps per second with nothing being rendered."""
+    from nerf_edu.view.scene import open_scene
+
+    for run, kw in ((tiny_run, {}), (avatar_run, {"frame": 1})):
+        scene = open_scene(run, device="cpu")
+        c2w, k = scene.default_camera()
+        direct = scene.render(c2w, k, **kw)
+        image, calls = _render_from_a_viewer_thread(scene, c2w, k, **kw)
+        assert calls == [], f"{run.name}: torch called in the viewer thread: {calls[:5]}"
+        assert isinstance(image, np.ndarray) and image.dtype == np.float32
+        np.testing.assert_array_equal(image, direct)

@@ -134,13 +134,17 @@ class RunScene:
         if frame is not None:
             raise ValueError("frame: a NeRF run has no frames; pass frame=None")
         spec = model_spec(self.config.model)
-        c2w = torch.as_tensor(np.asarray(c2w, dtype=np.float64))
-        origins, directions = pixel_rays(intrinsics, c2w)
-        out = self._exclusive(lambda: spec.render_image(
-            self.config, self.fields, origins.to(torch.float32).to(self.device),
-            directions.to(torch.float32).to(self.device), self.data.aabb.to(self.device),
-            background=self.data.background.to(self.device)))
-        return out["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32)
+        c2w = np.asarray(c2w, dtype=np.float64)
+
+        def render() -> np.ndarray:  # every torch operation of it: see _exclusive
+            origins, directions = pixel_rays(intrinsics, torch.as_tensor(c2w))
+            out = spec.render_image(
+                self.config, self.fields, origins.to(torch.float32).to(self.device),
+                directions.to(torch.float32).to(self.device), self.data.aabb.to(self.device),
+                background=self.data.background.to(self.device))
+            return out["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32)
+
+        return self._exclusive(render)
 
     def _exclusive(self, fn):
         """``fn()`` under :attr:`lock`; with :class:`StepTurns` (a training in this process),
@@ -224,7 +228,16 @@ class StepTurns:
     step (:attr:`step_lock`, the training's side, is held around each step and serves the
     queue when released); once the training has ended (:meth:`retire`), or when asked from the
     training's thread, a render runs at once. Used as a context manager (a checkpoint swapped
-    in) it is a plain :class:`TurnLock`."""
+    in) it is a plain :class:`TurnLock`.
+
+    The queued call must hold *every* torch operation of the render, down to its rays and the
+    final clamp (:meth:`RunScene.render` does): a viewer thread that runs even one parallel
+    operator gets an OpenMP team of its own, and once a process has more OpenMP threads than
+    cores, libgomp stops spinning at its barriers and puts the waiting workers to sleep, so
+    every parallel operator of the training then sleeps and wakes its workers (measured on 2
+    cores: 6 000 such context switches a second in the training's threads, and 0.6 of its
+    steps per second with the camera at rest and nothing rendered, for as long as that viewer
+    thread lived)."""
 
     def __init__(self) -> None:
         self._lock = TurnLock()
@@ -360,9 +373,9 @@ class AvatarRunScene(RunScene):
         if not 0 <= j < self.frames:
             raise ValueError(f"frame: {j} is not a test frame; use 0..{self.frames - 1}")
         camera = (np.asarray(c2w, dtype=np.float64), intrinsics)
-        image, _ = self._exclusive(
-            lambda: render_frame(self.fields["field"], self.data.test, j, camera=camera))
-        return image.cpu().numpy().astype(np.float32)
+        return self._exclusive(lambda: render_frame(
+            self.fields["field"], self.data.test, j, camera=camera)[0].cpu().numpy()
+            .astype(np.float32))
 
 
 def open_scene(run_dir: str | Path, device: str = "auto") -> RunScene:

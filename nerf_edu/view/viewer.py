@@ -40,10 +40,15 @@ two of its steps (:class:`~nerf_edu.view.scene.StepTurns`), so the two take turn
 thread pool and never spin two pools against each other. Once a camera's finest level has been
 shown, the view of the changing fields is drawn again — at the finest level that fits
 ``refresh_seconds``, then finer — from a budget that grows by ``refresh_share`` seconds per
-second (at most ``refresh_burst``): at rest, the viewer takes at most that share of the time;
-while the camera moves, its renders take at most ``moving_share`` of the time (half: about
-five coarse frames a second; measured on 2 cores with the browser beside it, the training
-keeps a third of its steps per second while the camera moves, three fifths at rest).
+second (at most ``refresh_burst``): at rest, the viewer takes at most that share of the time
+(5 %: its renders and the encoding of their images); while the camera moves, its renders take
+at most ``moving_share`` of the time (half: about five coarse frames a second). Every torch
+operation of a render runs in the training's thread, none in a viewer thread (see
+:class:`~nerf_edu.view.scene.StepTurns`). ``nerf-edu bench viewer`` measures what the training
+keeps of its steps per second with a headless browser beside it (record in
+``nerf_edu/bench/records/viewer.json``: on 2 cores, all of it at rest within the rounds'
+spread, a quarter while the camera moves — when the browser, too, draws every frame in
+software).
 ``nerf-edu view`` of a run that another process is training (its folder is locked) loads each
 new checkpoint as it appears while a browser looks, under the same budget, with one torch
 thread at the lowest priority (:func:`share_cpu`).
@@ -643,7 +648,11 @@ class ClientView:
         if final and not self._settled:  # from now on a live scene is drawn within budget
             self._settled = True
             self._bucket, self._bucket_time = 0.0, time.perf_counter()
+        t0 = time.perf_counter()
         self._send(out, kind, level, len(sizes), spent, final, step)
+        if budgeted:  # encoding the image (a PNG at the finest level) is part of its cost
+            self._tokens()
+            self._bucket -= time.perf_counter() - t0
 
     def _send(self, image: np.ndarray, kind: str, level: int, levels: int, seconds: float,
               final: bool, step: int) -> None:
@@ -694,7 +703,7 @@ class Viewer:
     def __init__(self, scene, *, host: str = "127.0.0.1", port: int = 8080, live: bool = False,
                  watch: bool = False, shared_cpu: bool = False, moving_seconds: float = 0.1,
                  first_seconds: float = 0.02, rest_seconds: float = 0.25,
-                 partial_seconds: float = 0.7, refresh_share: float = 0.1,
+                 partial_seconds: float = 0.7, refresh_share: float = 0.05,
                  refresh_seconds: float = 0.5, refresh_burst: float = 1.0,
                  moving_share: float = 0.5,
                  min_refresh: float = 1.0, poll_seconds: float = 1.0, jpeg_quality: int = 85,
