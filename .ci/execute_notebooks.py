@@ -312,7 +312,7 @@ def describe_failure(nb, err: CellExecutionError) -> str:
     return text.splitlines()[-1] if text else repr(err)
 
 
-def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, list[str]]:
+def run(path: Path, out_dir: Path, fast: bool) -> tuple[float, float, list[str]]:
     nb = nbformat.read(path, as_version=4)
     problems = check_source(nb, path.name)
     source_cells = list(nb.cells)

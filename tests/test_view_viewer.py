@@ -676,7 +676,7 @@ def test_a_render_for_the_viewer_calls_no_torch_in_the_viewer_thread(tiny_run, a
     training's thread: a viewer thread that ran even one parallel operator would get an
     OpenMP team of its own, and with more OpenMP threads than cores libgomp stops spinning
     at its barriers — measured on 2 cores: 6 000 sleeps and wake-ups a second in the
-    training's threads and 0.6 of its steps per second with nothing being rendered."""
+    training's threads and two thirds of its steps per second with nothing rendered."""
     from nerf_edu.view.scene import open_scene
 
     for run, kw in ((tiny_run, {}), (avatar_run, {"frame": 1})):

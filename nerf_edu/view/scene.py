@@ -235,7 +235,7 @@ class StepTurns:
     operator gets an OpenMP team of its own, and once a process has more OpenMP threads than
     cores, libgomp stops spinning at its barriers and puts the waiting workers to sleep, so
     every parallel operator of the training then sleeps and wakes its workers (measured on 2
-    cores: 6 000 such context switches a second in the training's threads, and 0.6 of its
+    cores: 6 000 such context switches a second in the training's threads, and two thirds of its
     steps per second with the camera at rest and nothing rendered, for as long as that viewer
     thread lived)."""
 
