@@ -656,6 +656,7 @@ def _render_from_a_viewer_thread(scene, c2w, k, **kw):
         with _TorchCalls() as mode:
             torch.zeros(1)  # the mode sees this thread's calls: the check below can fail
             out.append(scene.render(c2w, k, **kw))
+        assert mode.calls[:1] == ["zeros"], mode.calls[:3]
         # grad mode is a flag of the thread (render's no_grad), not an operator
         calls.extend(c for c in mode.calls[1:] if c != "_set_grad_enabled")
 
@@ -668,6 +669,7 @@ def _render_from_a_viewer_thread(scene, c2w, k, **kw):
             time.sleep(0.002)
     thread.join()
     turns.retire()
+    assert out, "the viewer thread's render failed"
     return out[0], calls
 
 
