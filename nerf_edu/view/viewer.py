@@ -555,6 +555,11 @@ class ClientView:
         self._bucket_time = now
         return self._bucket
 
+    def _spend(self, seconds: float) -> None:
+        """Take ``seconds`` of a resting view's work from the budget."""
+        self._tokens()
+        self._bucket -= seconds
+
     def _budget_wait(self, need: float | None = None) -> float:
         """Seconds until the bucket holds ``need`` (default: one band's worth)."""
         v = self.viewer
@@ -634,8 +639,7 @@ class ClientView:
                     continue  # the camera may have moved meanwhile
             band, seconds = self._render(view, rows_of(k, r0, r0 + rows), threads)
             if budgeted:
-                self._tokens()
-                self._bucket -= seconds
+                self._spend(seconds)
             out[r0:r0 + rows] = band
             spent += seconds
             r0 += rows
@@ -651,8 +655,7 @@ class ClientView:
         t0 = time.perf_counter()
         self._send(out, kind, level, len(sizes), spent, final, step)
         if budgeted:  # encoding the image (a PNG at the finest level) is part of its cost
-            self._tokens()
-            self._bucket -= time.perf_counter() - t0
+            self._spend(time.perf_counter() - t0)
 
     def _send(self, image: np.ndarray, kind: str, level: int, levels: int, seconds: float,
               final: bool, step: int) -> None:
